@@ -1,0 +1,1 @@
+"""The ``md`` command line."""

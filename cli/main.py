@@ -1,0 +1,72 @@
+"""The ``md`` click group: built-in verbs, then the verbs plugins add."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import warnings
+
+import click
+
+from mdcore import __version__
+from mdcore.errors import MdError
+
+#: modules whose ``command`` joins the group, in ``md --help`` order
+COMMAND_MODULES: tuple[str, ...] = (
+    "md_cli.shapes_cmd",
+    "md_cli.fit_cmd",
+    "md_cli.extract_cmd",
+    "md_cli.render_cmd",
+    "md_cli.bench_cmd",
+    "md_cli.plugins_cmd",
+    "md_cli.demo_cmd",
+)
+
+
+class MdGroup(click.Group):
+    """Turns :class:`MdError` from any verb into one ``Error:`` line and exit code 1."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except MdError as exc:
+            raise click.ClickException(str(exc)) from None
+
+
+@click.group(cls=MdGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="md")
+def cli() -> None:
+    """meshdiffusion: generate 3D meshes with diffusion models on tet grids.
+
+    \b
+    Example, the whole pipeline on procedural chairs:
+      md shapes --family chair --n 20 --out chairs
+      md fit chairs --out grids --res 32
+    """
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    click.echo(f"md: warning: {message}", err=True)
+
+
+def build_cli() -> click.Group:
+    from mdcore import registry
+
+    for module_name in COMMAND_MODULES:
+        cli.add_command(importlib.import_module(module_name).command)
+    registry.default().add_commands(cli)
+    return cli
+
+
+def main() -> None:
+    warnings.showwarning = _show_warning
+    try:
+        app = build_cli()
+    except MdError as exc:
+        click.echo(f"Error: {exc}", err=True)
+        sys.exit(1)
+    app(prog_name="md")
+
+
+if __name__ == "__main__":
+    main()

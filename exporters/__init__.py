@@ -1,0 +1,1 @@
+"""ONNX export of a trained denoiser and the torch-free onnxruntime sampler."""

@@ -1,0 +1,261 @@
+"""The plugin registry: discovery, a typed ``register`` per component kind, and look-up.
+
+Built-in implementations (``md_plugins``) are registered first, through the same hooks a
+third-party package uses; then entry points of group ``meshdiffusion``. A third-party plugin
+that fails to import or to register becomes one warning naming its distribution.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.metadata as metadata
+import os
+import re
+import warnings
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
+
+import pluggy
+
+from mdcore import hookspecs
+from mdcore.errors import MdError
+
+if TYPE_CHECKING:
+    import click
+
+ENTRY_POINT_GROUP = "meshdiffusion"
+BUILTIN = "built-in"
+
+#: component kind -> the hook that registers it
+KIND_HOOKS: dict[str, str] = {
+    "grid": "md_register_grids",
+    "extractor": "md_register_extractors",
+    "renderer": "md_register_renderers",
+    "denoiser": "md_register_denoisers",
+    "sampler": "md_register_samplers",
+    "shape": "md_register_shapes",
+}
+KINDS: tuple[str, ...] = tuple(KIND_HOOKS)
+
+_NAME = re.compile(r"^[a-z0-9]+(-[a-z0-9]+)*$")
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+class PluginError(MdError):
+    """A registration that cannot stand (bad or duplicate name)."""
+
+
+class UnknownComponentError(MdError, LookupError):
+    """No component of that kind has that name."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+class PluginLoadWarning(UserWarning):
+    """A third-party plugin failed to import or register and was skipped."""
+
+
+@dataclass(frozen=True)
+class Entry:
+    kind: str
+    name: str
+    factory: Callable[..., Any]
+    description: str
+    provider: str
+
+    def as_dict(self) -> dict[str, str]:
+        return {"name": self.name, "provider": self.provider, "description": self.description}
+
+
+class Register(Generic[F]):
+    """The callable a ``md_register_*`` hook receives: ``register(name, factory, *, description="")``."""
+
+    def __init__(self, registry: Registry, kind: str, provider: str) -> None:
+        self._registry = registry
+        self.kind = kind
+        self.provider = provider
+
+    def __call__(self, name: str, factory: F, *, description: str = "") -> None:
+        self._registry._add(Entry(self.kind, name, factory, description, self.provider))
+
+
+def _disabled_from_env() -> frozenset[str]:
+    raw = os.environ.get("MD_DISABLE_PLUGINS", "")
+    return frozenset(part.strip() for part in raw.split(",") if part.strip())
+
+
+class Registry:
+    """Discovers plugins once, then answers ``get``, ``names`` and ``describe``.
+
+    :param plugins: extra ``(name, object)`` plugins, registered after the built-ins.
+    :param builtins: load the ``md_plugins`` modules.
+    :param entry_points: load entry points of group ``meshdiffusion``.
+    :param disabled: names to block; a plugin name (entry point, distribution or built-in
+        module) drops the whole plugin, a component name drops that component. Defaults to
+        ``MD_DISABLE_PLUGINS`` (comma-separated).
+    """
+
+    def __init__(
+        self,
+        *,
+        plugins: Iterable[tuple[str, object]] = (),
+        builtins: bool = True,
+        entry_points: bool = True,
+        disabled: Iterable[str] | None = None,
+    ) -> None:
+        self._extra = list(plugins)
+        self._builtins = builtins
+        self._entry_points = entry_points
+        self.disabled = frozenset(disabled) if disabled is not None else _disabled_from_env()
+        self.pm = pluggy.PluginManager(hookspecs.PROJECT)
+        self.pm.add_hookspecs(hookspecs)
+        self.warnings: list[str] = []
+        self._providers: dict[str, str] = {}
+        self._entries: dict[str, dict[str, Entry]] = {kind: {} for kind in KINDS}
+        self._loaded = False
+
+    # discovery -------------------------------------------------------------------------
+
+    def _warn(self, message: str) -> None:
+        self.warnings.append(message)
+        warnings.warn(message, PluginLoadWarning, stacklevel=3)
+
+    def _plug(self, name: str, plugin: object, provider: str) -> None:
+        self.pm.register(plugin, name=name)
+        self._providers[name] = provider
+
+    def _discover(self) -> None:
+        if self._builtins:
+            import md_plugins
+
+            for module_name in md_plugins.BUILTIN_MODULES:
+                if module_name.rsplit(".", 1)[-1] in self.disabled:
+                    continue
+                self._plug(module_name, importlib.import_module(module_name), BUILTIN)
+        for name, plugin in self._extra:
+            if name not in self.disabled:
+                self._plug(name, plugin, name)
+        if self._entry_points:
+            for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
+                self._load_entry_point(ep)
+
+    def _load_entry_point(self, ep: metadata.EntryPoint) -> None:
+        dist = ep.dist
+        dist_name = dist.name if dist is not None else "unknown distribution"
+        provider = f"{dist_name}=={dist.version}" if dist is not None else dist_name
+        if {ep.name, dist_name} & self.disabled:
+            return
+        try:
+            plugin = ep.load()
+            self._plug(f"{dist_name}:{ep.name}", plugin, provider)
+        except Exception as exc:  # a broken third-party plugin must not break md
+            self._warn(
+                f"plugin {ep.name!r} from {provider} failed to load and was skipped: "
+                f"{type(exc).__name__}: {exc}"
+            )
+
+    def _call_hooks(self, hook_name: str, arguments: Callable[[str], dict[str, Any]]) -> None:
+        """Call each implementation itself, so that what it registers is credited to it."""
+        hook = getattr(self.pm.hook, hook_name)
+        for impl in reversed(hook.get_hookimpls()):  # pluggy keeps them last-registered first
+            provider = self._providers[impl.plugin_name]
+            try:
+                given = arguments(provider)
+                impl.function(**{name: given[name] for name in impl.argnames})
+            except PluginError:
+                raise
+            except Exception as exc:
+                if provider == BUILTIN:
+                    raise
+                self._warn(
+                    f"plugin {impl.plugin_name!r} from {provider} failed in {hook_name} and "
+                    f"was skipped: {type(exc).__name__}: {exc}"
+                )
+
+    def load(self) -> Registry:
+        if self._loaded:
+            return self
+        self._loaded = True
+        self._discover()
+        for kind, hook_name in KIND_HOOKS.items():
+            self._call_hooks(hook_name, lambda p, k=kind: {"register": Register(self, k, p)})
+        return self
+
+    def _add(self, entry: Entry) -> None:
+        if not _NAME.match(entry.name):
+            raise PluginError(
+                f"{entry.provider} registered {entry.kind} {entry.name!r}: names are "
+                "kebab-case (lowercase letters, digits and single dashes)"
+            )
+        if entry.name in self.disabled:
+            return
+        known = self._entries[entry.kind]
+        if entry.name in known:
+            raise PluginError(
+                f"duplicate {entry.kind} {entry.name!r}: registered by "
+                f"{known[entry.name].provider} and by {entry.provider}"
+            )
+        known[entry.name] = entry
+
+    # look-up -------------------------------------------------------------------------
+
+    def _check_kind(self, kind: str) -> None:
+        if kind not in self._entries:
+            raise UnknownComponentError(
+                f"unknown component kind {kind!r}; kinds are: {', '.join(KINDS)}"
+            )
+
+    def entry(self, kind: str, name: str) -> Entry:
+        self.load()
+        self._check_kind(kind)
+        try:
+            return self._entries[kind][name]
+        except KeyError:
+            known = ", ".join(sorted(self._entries[kind])) or "(none registered)"
+            raise UnknownComponentError(f"unknown {kind} {name!r}; known: {known}") from None
+
+    def get(self, kind: str, name: str) -> Callable[..., Any]:
+        """The factory registered as ``name`` for ``kind``."""
+        return self.entry(kind, name).factory
+
+    def names(self, kind: str) -> list[str]:
+        self.load()
+        self._check_kind(kind)
+        return sorted(self._entries[kind])
+
+    def describe(self) -> dict[str, list[Entry]]:
+        """Every kind with its entries, sorted by name."""
+        self.load()
+        return {kind: [e for _, e in sorted(entries.items())] for kind, entries in self._entries.items()}
+
+    def add_commands(self, cli: click.Group) -> None:
+        """Let every plugin add its subcommands to ``cli``."""
+        self.load()
+        self._call_hooks("md_register_commands", lambda _provider: {"cli": cli})
+
+
+_default: Registry | None = None
+
+
+def default() -> Registry:
+    """The process-wide registry (built-ins plus installed plugins), loaded on first use."""
+    global _default
+    if _default is None:
+        _default = Registry().load()
+    return _default
+
+
+def get(kind: str, name: str) -> Callable[..., Any]:
+    """The factory registered as ``name`` for ``kind`` in the default registry."""
+    return default().get(kind, name)
+
+
+def names(kind: str) -> list[str]:
+    return default().names(kind)
+
+
+def describe() -> dict[str, list[Entry]]:
+    return default().describe()
