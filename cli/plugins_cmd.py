@@ -10,7 +10,9 @@ from mdcore import registry
 
 
 @click.command("plugins")
-@click.option("--json", "as_json", is_flag=True, help="Print {kind: [{name, provider, description}]}.")
+@click.option(
+    "--json", "as_json", is_flag=True, help="Print {kind: [{name, provider, description}]}."
+)
 def command(as_json: bool) -> None:
     """List every registered component by kind, with its provider.
 

@@ -93,3 +93,28 @@ def md_register_commands(cli: click.Group) -> None:
 
     :param cli: the ``md`` click group; call ``cli.add_command(command)``.
     """
+
+
+def hook_specs() -> list:
+    """Every hook specification function, in definition order."""
+    return [f for name, f in globals().items() if name.startswith("md_register_")]
+
+
+def signature_text(spec) -> str:
+    """``name(arg: Type) -> None`` as written in the spec's source."""
+    import inspect
+
+    params = ", ".join(
+        f"{p.name}: {p.annotation}" for p in inspect.signature(spec).parameters.values()
+    )
+    return f"{spec.__name__}({params}) -> None"
+
+
+def hook_reference() -> str:
+    """The hook reference section of docs/plugins.md, generated from the specs above."""
+    import inspect
+
+    parts = []
+    for spec in hook_specs():
+        parts.append(f"### `{signature_text(spec)}`\n\n{inspect.getdoc(spec)}\n")
+    return "\n".join(parts)

@@ -71,7 +71,7 @@ class Entry:
 
 
 class Register(Generic[F]):
-    """The callable a ``md_register_*`` hook receives: ``register(name, factory, *, description="")``."""
+    """What a ``md_register_*`` hook receives: ``register(name, factory, *, description="")``."""
 
     def __init__(self, registry: Registry, kind: str, provider: str) -> None:
         self._registry = registry
@@ -229,7 +229,9 @@ class Registry:
     def describe(self) -> dict[str, list[Entry]]:
         """Every kind with its entries, sorted by name."""
         self.load()
-        return {kind: [e for _, e in sorted(entries.items())] for kind, entries in self._entries.items()}
+        return {
+            kind: [e for _, e in sorted(found.items())] for kind, found in self._entries.items()
+        }
 
     def add_commands(self, cli: click.Group) -> None:
         """Let every plugin add its subcommands to ``cli``."""

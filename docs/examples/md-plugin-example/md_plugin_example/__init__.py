@@ -1,0 +1,62 @@
+"""A vase shape family: a closed profile with real wall thickness, revolved about z."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mdcore import hookimpl
+
+
+def vase(rng: np.random.Generator):
+    """One vase and its parameters.
+
+    :param rng: the only source of randomness, so a seed reproduces the vase.
+    :returns: ``(trimesh.Trimesh, params)``; the mesh is closed and outward-wound.
+    """
+    import trimesh
+
+    height = float(rng.uniform(0.6, 0.9))
+    foot = float(rng.uniform(0.10, 0.18))
+    belly = float(rng.uniform(0.18, 0.30))
+    neck = float(rng.uniform(0.06, 0.12))
+    lip = float(rng.uniform(neck, neck + 0.08))
+    wall = float(rng.uniform(0.015, 0.03))
+    belly_at = float(rng.uniform(0.3, 0.6))
+
+    heights = np.linspace(0.0, 1.0, 24)
+    # The outer radius follows a smooth curve through foot, belly, neck and lip.
+    knots_z = [0.0, belly_at, 0.85, 1.0]
+    knots_r = [foot, belly, neck, lip]
+    outer = np.interp(heights, knots_z, knots_r)
+    outer = np.convolve(np.pad(outer, 2, mode="edge"), np.ones(5) / 5, mode="valid")
+    z = heights * height
+    inner = np.maximum(outer - wall, 1e-3)
+    above_floor = z > wall
+    # Profile in (r, z), counter-clockwise: up the outside, down the inside, across the floor.
+    profile = np.concatenate(
+        [
+            [[0.0, 0.0]],
+            np.stack([outer, z], axis=1),
+            np.stack([inner[above_floor][::-1], z[above_floor][::-1]], axis=1),
+            [[0.0, wall]],
+        ]
+    )
+    mesh = trimesh.creation.revolve(profile, sections=32)
+    if mesh.volume < 0:
+        mesh.invert()
+    mesh.apply_translation([0.0, 0.0, -height / 2])
+    mesh.apply_scale(0.9 / float(np.max(mesh.extents)))
+    params = {
+        "height": height,
+        "foot": foot,
+        "belly": belly,
+        "neck": neck,
+        "lip": lip,
+        "wall": wall,
+    }
+    return mesh, params
+
+
+@hookimpl
+def md_register_shapes(register):
+    register("vase", vase, description="revolved vase with a hollow body (example plugin)")

@@ -1,0 +1,75 @@
+"""Fixtures shared by the whole suite."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLE_PLUGIN = REPO / "docs" / "examples" / "md-plugin-example"
+
+
+def write_distribution(
+    root: Path, name: str, version: str, entry_points: dict[str, str], files: dict[str, str]
+) -> Path:
+    """An installed-looking distribution under ``root``: a dist-info folder plus its files.
+
+    ``importlib.metadata`` finds it as soon as ``root`` is on ``sys.path``, exactly as it finds a
+    pip-installed package, so entry-point discovery is exercised for real.
+    """
+    dist_info = root / f"{name.replace('-', '_')}-{version}.dist-info"
+    dist_info.mkdir(parents=True)
+    (dist_info / "METADATA").write_text(
+        f"Metadata-Version: 2.1\nName: {name}\nVersion: {version}\n"
+    )
+    lines = ["[meshdiffusion]"] + [f"{k} = {v}" for k, v in entry_points.items()]
+    (dist_info / "entry_points.txt").write_text("\n".join(lines) + "\n")
+    for relative, text in files.items():
+        path = root / relative
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    return root
+
+
+@pytest.fixture
+def site_dir(tmp_path, monkeypatch):
+    """A fresh folder on ``sys.path`` to put fake distributions in."""
+    root = tmp_path / "site"
+    root.mkdir()
+    monkeypatch.syspath_prepend(str(root))
+    return root
+
+
+@pytest.fixture
+def example_plugin(site_dir):
+    """The example plugin of docs/examples, as an installed distribution."""
+    source = (EXAMPLE_PLUGIN / "md_plugin_example" / "__init__.py").read_text()
+    write_distribution(
+        site_dir,
+        "md-plugin-example",
+        "0.1.0",
+        {"vase": "md_plugin_example"},
+        {"md_plugin_example/__init__.py": source},
+    )
+    return site_dir
+
+
+def run_md(*args: str, env: dict[str, str] | None = None, pythonpath: Path | None = None):
+    """Run ``md`` in a subprocess, as a user would; returns the CompletedProcess."""
+    full_env = dict(os.environ)
+    full_env.update(env or {})
+    if pythonpath is not None:
+        full_env["PYTHONPATH"] = os.pathsep.join(
+            filter(None, [str(pythonpath), full_env.get("PYTHONPATH", "")])
+        )
+    return subprocess.run(
+        [sys.executable, "-m", "md_cli.main", *args],
+        capture_output=True,
+        text=True,
+        env=full_env,
+        timeout=300,
+    )

@@ -1,0 +1,52 @@
+"""The ``md`` group: version, help, and how errors reach the user."""
+
+from __future__ import annotations
+
+import click
+from click.testing import CliRunner
+
+import mdcore
+from md_cli.main import build_cli
+from md_cli.options import ManyValues
+from tests.conftest import run_md
+
+
+def test_version_and_help():
+    result = run_md("--version")
+    assert result.returncode == 0 and result.stdout.strip() == f"md, version {mdcore.__version__}"
+    help_text = run_md("--help").stdout
+    for verb in ("fit", "shapes", "render", "bench", "plugins", "demo"):
+        assert f"  {verb}" in help_text
+
+
+def test_md_error_is_one_line_without_traceback():
+    cli = build_cli()
+
+    @click.command("fail-for-test")
+    def fail():
+        raise mdcore.MdError("grid record was fitted on bcc-32 but the checkpoint expects bcc-64")
+
+    cli.add_command(fail)
+    try:
+        result = CliRunner().invoke(cli, ["fail-for-test"])
+    finally:
+        cli.commands.pop("fail-for-test")
+    assert result.exit_code == 1
+    assert result.output == (
+        "Error: grid record was fitted on bcc-32 but the checkpoint expects bcc-64\n"
+    )
+
+
+def test_many_values_option_takes_words_up_to_the_next_option():
+    @click.command()
+    @click.option("--res", cls=ManyValues, type=int, default=(32,))
+    @click.option("--backend", cls=ManyValues, default=("torch",))
+    @click.argument("paths", nargs=-1)
+    def probe(res, backend, paths):
+        click.echo(f"{res} {backend} {paths}")
+
+    runner = CliRunner()
+    out = runner.invoke(probe, ["a", "--res", "32", "64", "128", "--backend", "x", "y"]).output
+    assert out == "(32, 64, 128) ('x', 'y') ('a',)\n"
+    assert runner.invoke(probe, []).output == "(32,) ('torch',) ()\n"
+    assert runner.invoke(probe, ["--res", "8", "--res", "16"]).output == "(8, 16) ('torch',) ()\n"

@@ -1,0 +1,48 @@
+"""Meta-tests: every hook is documented with its exact signature and has a test of its own."""
+
+from __future__ import annotations
+
+import inspect
+from pathlib import Path
+
+import pytest
+
+from mdcore import hookspecs
+
+REPO = Path(__file__).resolve().parents[1]
+PLUGINS_MD = (REPO / "docs" / "plugins.md").read_text()
+SPECS = hookspecs.hook_specs()
+
+
+def test_there_are_hooks():
+    assert {s.__name__ for s in SPECS} >= {
+        "md_register_grids",
+        "md_register_extractors",
+        "md_register_renderers",
+        "md_register_denoisers",
+        "md_register_samplers",
+        "md_register_commands",
+    }
+
+
+@pytest.mark.parametrize("spec", SPECS, ids=lambda s: s.__name__)
+def test_hook_documented_with_exact_signature(spec):
+    assert f"### `{hookspecs.signature_text(spec)}`" in PLUGINS_MD
+
+
+@pytest.mark.parametrize("spec", SPECS, ids=lambda s: s.__name__)
+def test_hook_has_param_lines_for_every_argument(spec):
+    doc = inspect.getdoc(spec)
+    for name in inspect.signature(spec).parameters:
+        assert f":param {name}:" in doc
+
+
+def test_generated_reference_is_current():
+    assert hookspecs.hook_reference() in PLUGINS_MD, "run: python docs/gen_hook_reference.py"
+
+
+@pytest.mark.parametrize("spec", SPECS, ids=lambda s: s.__name__)
+def test_hook_has_a_test_of_its_own(spec):
+    from tests.mdcore import test_hooks
+
+    assert callable(getattr(test_hooks, f"test_{spec.__name__}", None))
