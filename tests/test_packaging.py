@@ -2,32 +2,42 @@
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+SOURCES = ("pyproject.toml", "README.md", "mdcore", "plugins", "cli", "exporters")
 
 
 def test_wheel_holds_only_the_four_packages(tmp_path):
+    # Build from a copy: setuptools leaves a build/ folder beside the sources it builds.
+    source = tmp_path / "src"
+    source.mkdir()
+    for name in SOURCES:
+        if (REPO / name).is_dir():
+            shutil.copytree(REPO / name, source / name, ignore=shutil.ignore_patterns("__pycache__"))
+        else:
+            shutil.copy(REPO / name, source / name)
     subprocess.run(
         [
             sys.executable,
             "-m",
             "pip",
             "wheel",
-            str(REPO),
+            str(source),
             "--no-deps",
             "--no-build-isolation",
             "-q",
             "-w",
-            str(tmp_path),
+            str(tmp_path / "wheel"),
         ],
         check=True,
         capture_output=True,
     )
-    (wheel,) = tmp_path.glob("meshdiffusion-*.whl")
+    (wheel,) = (tmp_path / "wheel").glob("meshdiffusion-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     top = {name.split("/", 1)[0] for name in names}
     packages = {t for t in top if not t.endswith(".dist-info")}

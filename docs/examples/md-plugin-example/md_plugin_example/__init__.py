@@ -1,4 +1,4 @@
-"""A vase shape family: a closed profile with real wall thickness, revolved about z."""
+"""A vase shape family: a closed profile with real wall thickness, revolved about y (up)."""
 
 from __future__ import annotations
 
@@ -45,6 +45,8 @@ def vase(rng: np.random.Generator):
     if mesh.volume < 0:
         mesh.invert()
     mesh.apply_translation([0.0, 0.0, -height / 2])
+    # revolve() turns about z; md's shapes stand along +y, as ShapeNet's do.
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))
     mesh.apply_scale(0.9 / float(np.max(mesh.extents)))
     params = {
         "height": height,
