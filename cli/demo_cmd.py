@@ -1,9 +1,71 @@
-"""(being written)"""
+"""``md demo``: the pipeline end to end on a few procedural shapes, on this machine."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
 
 import click
+from tqdm import tqdm
+
+from md_cli.devices import pick_device, pick_renderer
+from mdcore import registry
+from mdcore.fit import Fitter, fit_config
+from mdcore.fit_dataset import find_sources, fit_dataset
+from mdcore.mesh_cleanup import CleanupConfig
+from mdcore.mesh_io import save_mesh
+from mdcore.preview import write_fit_preview
+from mdcore.record_mesh import record_to_mesh
+from mdcore.records import load_record
+from mdcore.shapes import make_instance
 
 
 @click.command("demo")
-def command() -> None:
-    """(being written)"""
-    raise click.ClickException("md demo is not built yet")
+@click.option("--out", "-o", default="demo-out", show_default=True, type=click.Path(path_type=Path))
+@click.option("--family", default="chair", show_default=True)
+@click.option("--n", "count", default=4, show_default=True, type=click.IntRange(1))
+@click.option("--res", default=32, show_default=True, type=int)
+@click.option("--device", default="auto", show_default=True)
+def command(out: Path, family: str, count: int, res: int, device: str) -> None:
+    """Make N procedural shapes, fit a tet grid to each, extract and preview them.
+
+    Writes OUT/shapes (source meshes), OUT/grids (records + manifest), OUT/meshes (extracted,
+    cleaned meshes) and OUT/preview.png (each source above its fitted grid's mesh).
+
+    \b
+    Example:
+      md demo --out demo-out
+      md demo --family mug --n 2 --res 48
+    """
+    began = time.perf_counter()
+    run_device = pick_device(device)
+    shapes = out / "shapes"
+    for index in range(count):
+        mesh, _ = make_instance(family, 0, index)
+        save_mesh(mesh, shapes / f"{family}_{index:04d}.obj")
+    click.echo(f"1/3 wrote {count} {family} meshes to {shapes}")
+
+    grid = registry.get("grid", "bcc")(resolution=res)
+    fitter = Fitter(
+        grid,
+        registry.get("extractor", "marching-tets")(),
+        registry.get("renderer", pick_renderer("auto", run_device))(device=run_device),
+        fit_config("fast"),
+        run_device,
+    )
+    with tqdm(total=count, unit="shape", desc="fit") as bar:
+        summary = fit_dataset(find_sources([shapes]), out / "grids", fitter, on_progress=bar.update)
+    click.echo(
+        f"2/3 fitted {summary.done} grids ({grid.key}, median chamfer "
+        f"{summary.median_chamfer:.2e}) in {out / 'grids'}"
+    )
+
+    records = sorted((out / "grids").glob("*.safetensors"))
+    for record_path in records:
+        mesh = record_to_mesh(load_record(record_path), cleanup=CleanupConfig())
+        save_mesh(mesh, out / "meshes" / f"{record_path.stem}.obj")
+    write_fit_preview(records[:4], out / "preview.png", device=run_device)
+    click.echo(
+        f"3/3 extracted {len(records)} meshes to {out / 'meshes'}, preview {out / 'preview.png'}"
+    )
+    click.echo(f"demo done in {time.perf_counter() - began:.0f} s")

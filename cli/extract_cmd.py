@@ -1,9 +1,43 @@
-"""(being written)"""
+"""``md extract``: a grid record back to a mesh file."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import click
 
+from mdcore.mesh_cleanup import CleanupConfig
+from mdcore.mesh_io import save_mesh
+from mdcore.record_mesh import record_to_mesh
+from mdcore.records import load_record
+
 
 @click.command("extract")
-def command() -> None:
-    """(being written)"""
-    raise click.ClickException("md extract is not built yet")
+@click.argument("record", type=click.Path(path_type=Path))
+@click.option(
+    "--output",
+    "-o",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Mesh file to write (.obj, .ply or .glb).",
+)
+@click.option(
+    "--postprocess/--raw",
+    default=True,
+    show_default=True,
+    help="Remove small parts and Laplacian-smooth (lambda 0.25, 5 steps).",
+)
+@click.option("--extractor", default="marching-tets", show_default=True)
+def command(record: Path, output: Path, postprocess: bool, extractor: str) -> None:
+    """Turn a grid RECORD (.safetensors from md fit or md sample) into a mesh file.
+
+    \b
+    Example:
+      md extract grids/chair_0000.safetensors -o chair.obj
+      md extract grids/chair_0000.safetensors -o chair_raw.ply --raw
+    """
+    mesh = record_to_mesh(
+        load_record(record), extractor=extractor, cleanup=CleanupConfig() if postprocess else None
+    )
+    save_mesh(mesh, output)
+    click.echo(f"{output}: {mesh.num_verts} vertices, {mesh.num_faces} faces")
