@@ -118,7 +118,10 @@ def initial_sdf(grid: TetGrid, targets: Sequence[Target], config: FitConfig) -> 
 
 
 def sdf_edge_regulariser(grid: TetGrid, sdf: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy pushing each sign-changing edge towards a sharp step (nvdiffrec's).
+    """Cross-entropy pulling each end of a sign-changing edge towards the other end's sign.
+
+    nvdiffrec's regulariser: it charges every surface crossing, so spurious ones (floaters,
+    internal sheets) that the image losses do not see are removed.
 
     :param sdf: [B, V].
     :returns: scalar.
