@@ -83,12 +83,12 @@ def test_bad_input_is_one_error_line(cli, tmp_path):
 
 def test_bench_fit_prints_a_row_per_setting(cli):
     result = invoke(
-        cli, "bench", "fit", "--res", "8", "12", "--n", "1", "--preset", "fast", "--device", "cpu"
+        cli, "bench", "fit", "--res", "12", "16", "--n", "1", "--preset", "fast", "--device", "cpu"
     )
     assert result.exit_code == 0
     header, *rows = result.output.strip().splitlines()
     assert header.split()[:3] == ["grid", "batch", "device"]
-    assert [r.split()[0] for r in rows] == ["bcc-8", "bcc-12"]
+    assert [r.split()[0] for r in rows] == ["bcc-12", "bcc-16"]
     for row in rows:
         seconds, rate, cd, cd0, ratio = map(float, row.split()[3:])
         assert seconds > 0 and rate == pytest.approx(1 / seconds, rel=0.01, abs=0.01 / seconds)
