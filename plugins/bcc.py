@@ -14,13 +14,13 @@ Grids are memoised in-process and cached on disk (safetensors) for large R.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from mdcore import hookimpl
+from mdcore.atomic import atomic_write
 from mdcore.errors import MdError
 from mdcore.tetgrid import TET_EDGE_PAIRS, TetGrid
 
@@ -228,20 +228,11 @@ def _save(path: Path, grid: TetGrid) -> None:
     """Write atomically (temp file + rename); an unwritable cache dir only costs a rebuild."""
     from safetensors.torch import save_file
 
+    tensors = {name: _compact(getattr(grid, name)) for name in _FIELDS}
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
-        os.close(fd)
-        try:
-            save_file(
-                {name: _compact(getattr(grid, name)) for name in _FIELDS},
-                tmp,
-                metadata=_metadata(grid.resolution),
-            )
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        atomic_write(
+            path, lambda tmp: save_file(tensors, str(tmp), metadata=_metadata(grid.resolution))
+        )
     except OSError:
         return
 
