@@ -29,6 +29,7 @@ from md_plugins.marching_tets import (
     interpolate_crossings,
     split_meshes,
 )
+from md_plugins.warp_runtime import import_warp
 from mdcore import hookimpl
 from mdcore.errors import MdError
 from mdcore.mesh import Mesh
@@ -36,17 +37,7 @@ from mdcore.tetgrid import TetGrid
 
 
 def _import_warp():
-    try:
-        import warp as wp
-    except ImportError as exc:
-        raise MdError(
-            f"marching-tets-warp needs warp-lang ({exc}); pip install warp-lang, "
-            "or use the marching-tets extractor"
-        ) from None
-    # the start-up greeting would land in the middle of command output (it prints to stdout)
-    wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
-    wp.init()
-    return wp
+    return import_warp("marching-tets-warp")
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,6 @@ from mdcore.render import (
     KEY_NONE,
     RasterJob,
     Renderer,
-    edge_function,
     keys_to_ids,
     peel_threshold,
 )
@@ -59,11 +58,9 @@ def _instances(job: RasterJob) -> _Instances:
     y1 = torch.floor(ys.amax(dim=-1) - 0.5).clamp_max(job.height - 1.0)
     box_width = x1 - x0 + 1.0
     box_height = y1 - y0 + 1.0
-    origin = torch.stack([x0 + 0.5, y0 + 0.5], dim=-1)
-    a, b, c = corners.unbind(-2)
-    planes = edge_planes(a, b, c, origin)
+    planes, area = edge_planes(corners, torch.stack([x0 + 0.5, y0 + 0.5], dim=-1))
     ok = (zs >= job.near).all(dim=-1) & (box_width > 0.0) & (box_height > 0.0)  # NaN fails
-    ok &= planes[..., 12] != 0.0  # degenerate in screen space
+    ok &= area != 0.0  # degenerate in screen space
     box_width = torch.where(ok, box_width, 0.0).long()
     counts = (box_width * torch.where(ok, box_height, 0.0).long()).reshape(-1)
     device = job.screen.device
@@ -73,34 +70,41 @@ def _instances(job: RasterJob) -> _Instances:
     face = torch.arange(faces, device=device).expand(views, faces)
     first = (image * job.height + y0) * job.width + x0
     ints = torch.stack([first.reshape(-1), box_width.reshape(-1), face.reshape(-1)])
-    floats = planes[..., :12].reshape(-1, 12).t().contiguous()  # columns gather contiguously
+    floats = planes.reshape(-1, 12).t().contiguous()  # columns gather contiguously
     return _Instances(floats, ints, counts, counts.cumsum(0))
 
 
-def edge_planes(
-    a: torch.Tensor, b: torch.Tensor, c: torch.Tensor, origin: torch.Tensor
-) -> torch.Tensor:
-    """[..., 13] the planes :func:`_fragments` evaluates, plus the signed double area.
+def edge_planes(corners: torch.Tensor, origin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The planes :func:`_fragments` evaluates, and the signed double area.
 
-    Edge values are flipped to be >= 0 inside whatever the winding; the inverse-depth plane
-    interpolates 1/z with screen-space barycentrics (exact for perspective).
+    Edge j (joining corners j+1 and j+2) is ``e_j = e_j(origin) + a_j dx + b_j dy``, flipped
+    to be >= 0 inside whatever the winding; the inverse depth interpolates 1/z with
+    screen-space barycentrics (exact under perspective). The warp kernel evaluates the same
+    expressions in the same order.
+
+    :param corners: [..., 3, 3] screen ``(x, y, depth)`` of the corners.
+    :param origin: [..., 2] the centre of the bounding box's first pixel.
+    :returns: ``([..., 12] e0 e1 e2 a0 b0 a1 b1 a2 b2 1/z d/dx d/dy, [...] area)``.
     """
-    area = edge_function(a, b, c)
-    sign = torch.where(area < 0, -1.0, 1.0)
-    columns = []
-    for u, v in ((b, c), (c, a), (a, b)):
-        columns.append(sign * edge_function(u, v, origin))
-    for u, v in ((b, c), (c, a), (a, b)):
-        columns += [sign * (u[..., 1] - v[..., 1]), sign * (v[..., 0] - u[..., 0])]
-    scale = 1.0 / (sign * area)
-    iz = 1.0 / torch.stack([a[..., 2], b[..., 2], c[..., 2]], dim=-1)
-    edges = torch.stack(columns[:3], dim=-1)
-    steps = torch.stack(columns[3:], dim=-1).reshape(*area.shape, 3, 2)
-    inverse = (edges * iz).sum(dim=-1) * scale
-    gradient = (steps * iz[..., None]).sum(dim=-2) * scale[..., None]
-    return torch.cat(
-        [edges, steps.flatten(-2), inverse[..., None], gradient, area[..., None]], dim=-1
-    )
+    u = corners[..., [1, 2, 0], :2]
+    w = corners[..., [2, 0, 1], :2]
+    du = u - origin[..., None, :]
+    dw = w - origin[..., None, :]
+    e = du[..., 0] * dw[..., 1] - du[..., 1] * dw[..., 0]
+    area = e[..., 0] + e[..., 1] + e[..., 2]
+    sign = torch.where(area < 0, -1.0, 1.0)[..., None]
+    scale = 1.0 / (sign[..., 0] * area)
+    e = sign * e
+    a = sign * (u[..., 1] - w[..., 1])
+    b = sign * (w[..., 0] - u[..., 0])
+    iz = 1.0 / corners[..., 2]
+
+    def plane(c: torch.Tensor) -> torch.Tensor:
+        return (c[..., 0] * iz[..., 0] + c[..., 1] * iz[..., 1] + c[..., 2] * iz[..., 2]) * scale
+
+    steps = torch.stack([a, b], dim=-1).flatten(-2)  # a0 b0 a1 b1 a2 b2
+    planes = torch.cat([e, steps, torch.stack([plane(e), plane(a), plane(b)], dim=-1)], dim=-1)
+    return planes, area
 
 
 def _chunks(instances: _Instances, cap: int) -> list[tuple[int, int, int]]:

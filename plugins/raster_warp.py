@@ -12,6 +12,7 @@ import functools
 
 import torch
 
+from md_plugins.warp_runtime import import_warp
 from mdcore import hookimpl
 from mdcore.errors import MdError
 from mdcore.render import (
@@ -24,19 +25,8 @@ from mdcore.render import (
 )
 
 
-@functools.cache
 def _warp():
-    import warp as wp
-
-    # keep warp's banner, per-module build lines and "no CUDA driver" notice off md's output
-    wp.config.quiet = True
-    if hasattr(wp.config, "log_level"):
-        wp.config.log_level = max(wp.config.log_level, wp.LOG_ERROR)
-        wp.init()
-        wp.config.log_level = wp.LOG_WARNING
-    else:
-        wp.init()
-    return wp
+    return import_warp("the warp renderer")
 
 
 @functools.cache
@@ -74,18 +64,21 @@ def _depth_test_kernel():
         y1 = wp.min(wp.floor(wp.max(wp.max(a[1], b[1]), c[1]) - 0.5), float(height) - 1.0)
         if not (x1 - x0 + 1.0 > 0.0 and y1 - y0 + 1.0 > 0.0):
             return
-        area = edge(a, b, c[0], c[1])
+        # the planes of md_plugins.raster_torch.edge_planes, term for term
+        ox = x0 + 0.5
+        oy = y0 + 0.5
+        e0 = edge(b, c, ox, oy)
+        e1 = edge(c, a, ox, oy)
+        e2 = edge(a, b, ox, oy)
+        area = e0 + e1 + e2
         if area == 0.0:
             return
-        # the planes of md_plugins.raster_torch.edge_planes, term for term
         sign = 1.0
         if area < 0.0:
             sign = -1.0
-        ox = x0 + 0.5
-        oy = y0 + 0.5
-        e0 = sign * edge(b, c, ox, oy)
-        e1 = sign * edge(c, a, ox, oy)
-        e2 = sign * edge(a, b, ox, oy)
+        e0 = sign * e0
+        e1 = sign * e1
+        e2 = sign * e2
         a0 = sign * (b[1] - c[1])
         b0 = sign * (c[0] - b[0])
         a1 = sign * (c[1] - a[1])
