@@ -17,7 +17,13 @@ import torch.nn.functional as F
 
 from mdcore.errors import MdError
 from mdcore.mesh import Mesh
-from mdcore.surface_points import chamfer, nearest, sample_surface, winding_numbers
+from mdcore.surface_points import (
+    chamfer,
+    nearest,
+    sample_surface,
+    sample_surfaces,
+    winding_numbers,
+)
 from mdcore.tetgrid import DEFAULT_DEFORM_SCALE, TetGrid
 
 
@@ -197,20 +203,14 @@ class Fitter:
         depth_err = (out.depth - depth_t).abs() / scale * hit_both
         depth = (depth_err.flatten(1).sum(1) / hit_both.flatten(1).sum(1).clamp_min(1)).sum()
         mask = (out.mask[:, :, 0] - mask_t[:, :, 0]).square().flatten(1).mean(1).sum()
-        cham = self.verts.new_zeros(())
-        for mesh, target in zip(meshes, targets, strict=True):
-            if mesh.num_faces == 0:
-                continue
-            ours = sample_surface(mesh.verts, mesh.faces, c.chamfer_points, generator)
-            theirs = target.points[
-                torch.randint(
-                    target.points.shape[0],
-                    (c.chamfer_points,),
-                    device=self.device,
-                    generator=generator,
-                )
-            ]
-            cham = cham + chamfer(ours, theirs) / scale**2
+        has_surface = torch.tensor([m.num_faces > 0 for m in meshes], device=self.device)
+        ours = sample_surfaces(meshes, c.chamfer_points, generator)
+        pool = torch.stack([t.points for t in targets])  # [B, P, 3]
+        pick_points = torch.randint(
+            pool.shape[1], (len(targets), c.chamfer_points), device=self.device, generator=generator
+        )
+        theirs = torch.gather(pool, 1, pick_points[..., None].expand(-1, -1, 3))
+        cham = (chamfer(ours, theirs) * has_surface).sum() / scale**2
         return {"depth": depth, "mask": mask, "chamfer": cham}
 
     # optimisation ----------------------------------------------------------------------

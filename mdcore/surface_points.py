@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+import numpy as np
 import torch
+from torch.nn.utils.rnn import pad_sequence
+
+from mdcore.mesh import Mesh
 
 
 def sample_surface(
@@ -28,38 +34,80 @@ def sample_surface(
     return tri[:, 0] + u * (tri[:, 1] - tri[:, 0]) + v * (tri[:, 2] - tri[:, 0])
 
 
-def nearest(query: torch.Tensor, points: torch.Tensor, chunk: int = 4096) -> torch.Tensor:
-    """Index of the nearest of ``points`` [M, 3] for each of ``query`` [N, 3]; no gradient.
+def sample_surfaces(
+    meshes: Sequence[Mesh], n: int, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """``n`` points by area on each of B meshes at once, differentiable w.r.t. the vertices.
 
-    A KD-tree on the CPU, blocked brute force on other devices (where it is faster).
+    :returns: [B, n, 3]; rows of meshes without faces are zeros.
     """
+    corners = pad_sequence([m.verts[m.faces] for m in meshes], batch_first=True)  # [B, F, 3, 3]
+    if corners.shape[1] == 0:
+        return corners.new_zeros(len(meshes), n, 3)
+    with torch.no_grad():
+        areas = torch.linalg.cross(
+            corners[:, :, 1] - corners[:, :, 0], corners[:, :, 2] - corners[:, :, 0]
+        ).norm(dim=-1)
+        empty = areas.sum(dim=1) == 0
+        areas[empty] = 1.0  # any valid row; these samples are zeroed below
+        chosen = torch.multinomial(areas, n, replacement=True, generator=generator)  # [B, n]
+        u, v = torch.rand(
+            2, len(meshes), n, 1, device=corners.device, dtype=corners.dtype, generator=generator
+        )
+        flip = (u + v) > 1
+        u, v = torch.where(flip, 1 - u, u), torch.where(flip, 1 - v, v)
+    tri = torch.gather(corners, 1, chosen[..., None, None].expand(-1, -1, 3, 3))
+    points = tri[:, :, 0] + u * (tri[:, :, 1] - tri[:, :, 0]) + v * (tri[:, :, 2] - tri[:, :, 0])
+    return points.masked_fill(empty[:, None, None], 0.0)
+
+
+def nearest(query: torch.Tensor, points: torch.Tensor, block: int = 2**28) -> torch.Tensor:
+    """Index of the nearest of ``points`` for each ``query`` point; no gradient.
+
+    :param query: [N, 3] or [B, N, 3].
+    :param points: [M, 3] or [B, M, 3].
+    :param block: most distances held at once on an accelerator (bounds memory).
+    :returns: [N] or [B, N] int64 indices into ``points``.
+
+    A KD-tree on the CPU, blocked brute force elsewhere (where it is faster).
+    """
+    if query.dim() == 2:
+        return nearest(query[None], points[None], block)[0]
     if query.device.type == "cpu":
         from scipy.spatial import cKDTree
 
-        _, index = cKDTree(points.detach().double().numpy()).query(
-            query.detach().double().numpy(), workers=-1
-        )
-        return torch.as_tensor(index, dtype=torch.int64)
-    found = []
+        rows = [
+            cKDTree(p.detach().double().numpy()).query(q.detach().double().numpy(), workers=-1)[1]
+            for q, p in zip(query, points, strict=True)
+        ]
+        return torch.as_tensor(np.stack(rows), dtype=torch.int64)
+    per_row = max(1, block // (points.shape[0] * max(1, points.shape[1])))
     with torch.no_grad():
-        for start in range(0, query.shape[0], chunk):
-            found.append(torch.cdist(query[start : start + chunk], points).argmin(dim=1))
-    return torch.cat(found)
+        found = [
+            torch.cdist(query[:, s : s + per_row], points).argmin(dim=2)
+            for s in range(0, query.shape[1], per_row)
+        ]
+    return torch.cat(found, dim=1)
 
 
 def one_sided(query: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """[N] squared distance from each query point to its nearest point, differentiable."""
-    return (query - points[nearest(query, points)]).square().sum(dim=1)
+    """Squared distance from each query point to its nearest point, differentiable.
+
+    :param query: [N, 3] or [B, N, 3]; ``points`` likewise. :returns: [N] or [B, N].
+    """
+    index = nearest(query, points)
+    found = torch.gather(points, -2, index[..., None].expand(*index.shape, 3))
+    return (query - found).square().sum(dim=-1)
 
 
 def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Symmetric chamfer distance: mean squared nearest-neighbour distance, both ways.
 
-    :param a: [N, 3] points.
-    :param b: [M, 3] points.
-    :returns: scalar, differentiable w.r.t. both.
+    :param a: [N, 3] or [B, N, 3] points.
+    :param b: [M, 3] or [B, M, 3] points.
+    :returns: scalar or [B], differentiable w.r.t. both.
     """
-    return one_sided(a, b).mean() + one_sided(b, a).mean()
+    return one_sided(a, b).mean(dim=-1) + one_sided(b, a).mean(dim=-1)
 
 
 def winding_numbers(

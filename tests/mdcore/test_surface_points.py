@@ -62,3 +62,22 @@ def test_winding_numbers_inside_outside_and_overlaps():
         torch.tensor(both.faces),
     )
     assert w.tolist() == pytest.approx([2.0, 1.0, 0.0], abs=1e-6)
+
+
+def test_batched_sampling_keeps_each_mesh_apart():
+    from mdcore.mesh import Mesh
+    from mdcore.surface_points import sample_surfaces
+
+    small, large = sphere(0.1, 2), sphere(0.4, 1)
+    empty = Mesh(torch.zeros(0, 3, dtype=torch.float64), torch.zeros(0, 3, dtype=torch.int64))
+    meshes = [Mesh(*small), empty, Mesh(*large)]
+    points = sample_surfaces(meshes, 3000, torch.Generator().manual_seed(2))
+    assert points.shape == (3, 3000, 3)
+    radius = points.norm(dim=-1)
+    assert radius[0].max() <= 0.1001 and radius[0].min() > 0.09
+    assert torch.all(points[1] == 0)
+    assert radius[2].max() <= 0.4001 and radius[2].min() > 0.3
+    # batched chamfer equals the per-row one
+    other = torch.rand(3, 500, 3, dtype=torch.float64)
+    rows = torch.stack([chamfer(points[i], other[i]) for i in range(3)])
+    assert torch.allclose(chamfer(points, other), rows)
