@@ -79,6 +79,6 @@ def command(res, count, batch, family, preset, device, renderer, extractor, seed
     )
     for key, b, dev, sec, rate, cd, cd0 in rows:
         click.echo(
-            f"{key:<8} {b:>5} {dev:<7} {sec:>8.3f} {rate:>8.2f} {cd:>10.3e} {cd0:>10.3e} "
+            f"{key:<8} {b:>5} {dev:<7} {sec:>8.3f} {rate:>8.3f} {cd:>10.3e} {cd0:>10.3e} "
             f"{cd / cd0:>6.2f}"
         )

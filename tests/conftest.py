@@ -5,9 +5,13 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
+
+# Grids cached on disk by the suite go to a throw-away folder, not the user's cache.
+os.environ.setdefault("MD_CACHE_DIR", tempfile.mkdtemp(prefix="md-test-cache-"))
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE_PLUGIN = REPO / "docs" / "examples" / "md-plugin-example"

@@ -18,7 +18,9 @@ def test_wheel_holds_only_the_four_packages(tmp_path):
     source.mkdir()
     for name in SOURCES:
         if (REPO / name).is_dir():
-            shutil.copytree(REPO / name, source / name, ignore=shutil.ignore_patterns("__pycache__"))
+            shutil.copytree(
+                REPO / name, source / name, ignore=shutil.ignore_patterns("__pycache__")
+            )
         else:
             shutil.copy(REPO / name, source / name)
     subprocess.run(

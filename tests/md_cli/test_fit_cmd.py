@@ -91,7 +91,7 @@ def test_bench_fit_prints_a_row_per_setting(cli):
     assert [r.split()[0] for r in rows] == ["bcc-12", "bcc-16"]
     for row in rows:
         seconds, rate, cd, cd0, ratio = map(float, row.split()[3:])
-        assert seconds > 0 and rate == pytest.approx(1 / seconds, rel=0.01, abs=0.01 / seconds)
+        assert seconds > 0 and rate == pytest.approx(1 / seconds, rel=0.01, abs=0.002)
         assert cd > 0 and ratio == pytest.approx(cd / cd0, rel=0.02)
 
 

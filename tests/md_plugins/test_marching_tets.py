@@ -209,6 +209,8 @@ def test_bad_shapes_are_md_errors(grid16, name):
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("name", EXTRACTORS)
 def test_cuda_matches_cpu(grid16, name):
+    if name == "marching-tets-warp":
+        pytest.importorskip("warp", reason="warp-lang is not installed on this machine")
     sdf = torch.randn(2, grid16.num_verts)
     positions = jittered(grid16, 2)
     ex = extractor(name)
