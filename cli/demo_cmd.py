@@ -6,9 +6,9 @@ import time
 from pathlib import Path
 
 import click
-from tqdm import tqdm
 
 from md_cli.devices import pick_device, pick_renderer
+from md_cli.progress import shape_bar
 from mdcore import registry
 from mdcore.fit import Fitter, fit_config
 from mdcore.fit_dataset import find_sources, fit_dataset
@@ -53,7 +53,7 @@ def command(out: Path, family: str, count: int, res: int, device: str) -> None:
         fit_config("fast"),
         run_device,
     )
-    with tqdm(total=count, unit="shape", desc="fit") as bar:
+    with shape_bar(count, "fit") as bar:
         summary = fit_dataset(find_sources([shapes]), out / "grids", fitter, on_progress=bar.update)
     click.echo(
         f"2/3 fitted {summary.done} grids ({grid.key}, median chamfer "

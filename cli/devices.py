@@ -33,6 +33,6 @@ def pick_renderer(name: str, device: torch.device) -> str:
 
 
 def pick_extractor(name: str, device: torch.device) -> str:
-    """``auto`` is the torch extractor: measured faster than the Warp one on both CPU and GPU
-    once topology tables are precomputed (docs/benchmarks.md)."""
+    """``auto`` is the torch extractor: on the CPU it is 3x faster than the Warp one at R=64
+    (docs/benchmarks.md); Warp on a GPU has not been measured, so it stays opt-in there."""
     return "marching-tets" if name == "auto" else name

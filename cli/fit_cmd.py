@@ -6,9 +6,9 @@ import os
 from pathlib import Path
 
 import click
-from tqdm import tqdm
 
 from md_cli.devices import pick_device, pick_extractor, pick_renderer
+from md_cli.progress import shape_bar
 from mdcore import registry
 from mdcore.fit import PRESETS, fit_config
 from mdcore.fit_dataset import Shard, find_sources, fit_dataset
@@ -66,7 +66,7 @@ def command(
         config,
         run_device,
     )
-    with tqdm(total=len(sources), unit="shape", desc="fit", dynamic_ncols=True) as bar:
+    with shape_bar(len(sources), "fit") as bar:
 
         def show(summary):
             bar.set_postfix(

@@ -236,7 +236,7 @@ class Fitter:
             groups.append({"params": [sdf], "lr": c.lr_sdf})
         optimiser = torch.optim.Adam(groups)
         cameras, rendered = bank
-        last: dict[str, float] = {}
+        terms: dict[str, torch.Tensor] = {}
         for step in range(iters):
             pick = torch.randint(
                 c.view_bank, (len(targets), c.views), device=self.device, generator=generator
@@ -260,10 +260,10 @@ class Fitter:
             optimiser.step()
             with torch.no_grad():
                 deform.clamp_(-1.0, 1.0)  # clipped, not tanh-ed: offsets use the whole range
-            last = {k: float(v.detach()) / len(targets) for k, v in terms.items()}
             if on_step is not None:
                 on_step()
-        return last
+        # read back once: a host sync per step would stall a GPU between steps
+        return {k: float(v.detach()) / len(targets) for k, v in terms.items()}
 
     def fit(
         self, targets: Sequence[Target], on_step: Callable[[], None] | None = None

@@ -427,33 +427,35 @@ def _walk_to_silhouette(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Follow segments p -> q across faces to the first silhouette edge.
 
-    Written with few, whole-batch tensor operations per step: on a GPU this loop is bound by
-    kernel launches, not arithmetic.
+    Each step works on the segments still walking only (most stop in the first step), with
+    flat row gathers: 2-D advanced indexing is several times slower on the CPU.
 
     :returns: ``(face, edge, found)``, each [P]: the face whose edge ``edge`` (opposite that
         corner) is crossed, and whether one was found.
     """
-    ends = torch.stack([p, q], dim=1)[:, :, None, None, :]  # [P, 2 (p, q), 1, 1, 2]
+    num_verts = screen.shape[1]
+    xy = screen[..., :2].reshape(-1, 2)
     flat_adjacency = adjacency.reshape(-1)
-    # corners (j+1, j+2) of edge j, as one gather
-    pairs = torch.tensor([[1, 2, 0], [2, 0, 1]], device=faces.device)
-    xy = screen[..., :2]
 
-    def edges_and_orientation(current: torch.Tensor):
-        """[P, 2, 3] edge functions at p and q, and [P, 1] orientation (+-1, 0 degenerate)."""
-        uw = xy[view[:, None, None], faces[current[:, None, None], pairs]]  # [P, 2, 3, 2]
-        d = uw[:, None] - ends  # [P, 2 (p, q), 2 (u, w), 3, 2]
-        e = d[:, :, 0, :, 0] * d[:, :, 1, :, 1] - d[:, :, 0, :, 1] * d[:, :, 1, :, 0]
+    def edges_and_orientation(rows: torch.Tensor, current: torch.Tensor):
+        """[A, 2, 3] edge functions at p and q, and [A, 1] orientation (+-1, 0 degenerate)."""
+        corner = view[rows, None] * num_verts + faces.index_select(0, current)
+        c = xy.index_select(0, corner.reshape(-1)).reshape(-1, 1, 3, 2)
+        d = c - ends.index_select(0, rows)  # [A, 2 (p, q), 3, 2]
+        u, w = d.roll(-1, dims=2), d.roll(-2, dims=2)  # corners j+1, j+2 of edge j
+        e = u[..., 0] * w[..., 1] - u[..., 1] * w[..., 0]
         # the three edge functions sum to twice the signed area wherever the point is
         return e, torch.sign(e[:, 0].sum(dim=-1, keepdim=True))
 
+    ends = torch.stack([p, q], dim=1)[:, :, None, :]  # [P, 2 (p, q), 1, 2]
     count = face.shape[0]
-    edge = torch.zeros(count, dtype=torch.int64, device=face.device)
+    out_face = face.clone()
+    out_edge = torch.zeros(count, dtype=torch.int64, device=face.device)
     found = torch.zeros(count, dtype=torch.bool, device=face.device)
-    active = torch.ones(count, dtype=torch.bool, device=face.device)
-    entered = torch.zeros(count, 1, dtype=screen.dtype, device=face.device)
+    rows = torch.arange(count, device=face.device)  # the segments still walking
     current = face
-    e, orientation = edges_and_orientation(current)
+    entered = torch.zeros(count, 1, dtype=screen.dtype, device=face.device)
+    e, orientation = edges_and_orientation(rows, current)
     for _ in range(steps):
         e = e * orientation[:, None]  # >= 0 inside
         fall = e[:, 0] - e[:, 1]  # > 0 for the edges the segment leaves through
@@ -462,17 +464,20 @@ def _walk_to_silhouette(
         lost = exit_alpha >= 1.0  # the face reaches q: no crossing to find
         neighbour = flat_adjacency[current * 3 + exit_edge]
         following = neighbour.clamp_min(0)
-        e, next_orientation = edges_and_orientation(following)
+        e, next_orientation = edges_and_orientation(rows, following)
         silhouette = (neighbour < 0) | (next_orientation != orientation)[:, 0]
-        hit = active & (silhouette > lost)
-        edge = torch.where(hit, exit_edge, edge)
-        face = torch.where(hit, current, face)
-        found |= hit
-        active &= ~(silhouette | lost)
-        if not bool(active.any()):
+        hit = silhouette & ~lost
+        # rows are distinct, so these are plain scatters; one host sync per step (nonzero)
+        out_face[rows] = torch.where(hit, current, out_face[rows])
+        out_edge[rows] = torch.where(hit, exit_edge, out_edge[rows])
+        found[rows] = found[rows] | hit
+        walking = (~(silhouette | lost)).nonzero()[:, 0]
+        if walking.numel() == 0:
             break
-        current, orientation, entered = following, next_orientation, exit_alpha[:, None]
-    return face, edge, found
+        rows, current = rows[walking], following[walking]
+        e, orientation = e[walking], next_orientation[walking]
+        entered = exit_alpha[walking, None]
+    return out_face, out_edge, found
 
 
 def shade(

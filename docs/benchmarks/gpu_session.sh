@@ -18,5 +18,6 @@ python3 -m pytest -q -p no:cacheprovider tests/md_plugins/test_marching_tets.py 
   md bench extract --res 64 128 --backend marching-tets --device cuda --batch 8
   echo "## render"; md bench render --tris 10k 100k --size 256 512 --backend torch --device cuda
   echo "## fit, single"; md bench fit --res 64 --n 4 --batch 1 --device cuda
-  echo "## fit, batched, 20 chairs"; md bench fit --res 64 --n 20 --batch 20 --device cuda
+  echo "## fit, batched, 20 and 32 chairs"; md bench fit --res 64 --n 20 --batch 20 --device cuda
+  md bench fit --res 64 --n 32 --batch 32 --device cuda
 } 2>/dev/null | tee "${OUT:-/tmp}/tables.txt"

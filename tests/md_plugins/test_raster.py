@@ -103,3 +103,23 @@ def test_renderers_are_registered():
     assert {"torch", "warp"} <= set(registry.names("renderer"))
     assert isinstance(registry.get("renderer", "torch")(device="cpu"), TorchRasterizer)
     assert WarpRasterizer.supports("cpu")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_render_matches_cpu_with_gradients():
+    meshes = random_meshes(7)
+    cams = random_cameras(3, radius=1.6, generator=torch.Generator().manual_seed(8))
+    results = []
+    for device in ("cpu", "cuda"):
+        verts = [m.verts.to(device).requires_grad_(True) for m in meshes]
+        out = TorchRasterizer(device).render(
+            [Mesh(v, m.faces.to(device)) for v, m in zip(verts, meshes, strict=True)], cams, 48
+        )
+        (out.depth.square().sum() + out.mask.sum()).backward()
+        results.append((out, [v.grad.cpu() for v in verts]))
+    (cpu, cpu_grad), (gpu, gpu_grad) = results
+    same = gpu.tri_id.cpu() == cpu.tri_id
+    assert same.float().mean() > 0.999
+    assert torch.allclose(gpu.depth.cpu()[same], cpu.depth[same], atol=1e-4)
+    for a, b in zip(cpu_grad, gpu_grad, strict=True):
+        assert (a - b).norm() <= 1e-3 * a.norm() + 1e-4

@@ -1,0 +1,16 @@
+"""The progress bar of commands that advance by fractions of a shape."""
+
+from __future__ import annotations
+
+from tqdm import tqdm
+
+#: tqdm's default layout with the count to one decimal: fitting reports partial shapes
+_FRACTIONAL = (
+    "{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total_fmt} [{elapsed}<{remaining}, "
+    "{rate_fmt}{postfix}]"
+)
+
+
+def shape_bar(total: int, desc: str) -> tqdm:
+    """A bar over ``total`` shapes that accepts fractional updates."""
+    return tqdm(total=total, unit="shape", desc=desc, dynamic_ncols=True, bar_format=_FRACTIONAL)
