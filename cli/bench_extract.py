@@ -9,10 +9,7 @@ times faster than the baseline each one is.
 
 from __future__ import annotations
 
-import statistics
 import sys
-import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import click
@@ -20,6 +17,7 @@ import torch
 from tqdm import tqdm
 
 import mdcore
+from md_cli.bench_report import median_ms, text_table
 from md_cli.devices import pick_device
 from md_cli.options import ManyValues
 from md_plugins.marching_tets import CASE_COUNT, CASE_TRIANGLES
@@ -95,23 +93,6 @@ class Row:
     note: str = ""
 
 
-def _median_ms(run: Callable[[], object], device: torch.device, repeats: int) -> float:
-    def sync() -> None:
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-
-    for _ in range(2):  # warm-up: tables, caches, kernel compilation
-        run()
-    times = []
-    for _ in range(repeats):
-        sync()
-        start = time.perf_counter()
-        run()
-        sync()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times) * 1e3
-
-
 def _time_backend(name: str, grid: TetGrid, sdf, positions, device, repeats) -> Row:
     row = Row(grid.key, name, str(device))
     try:
@@ -126,7 +107,7 @@ def _time_backend(name: str, grid: TetGrid, sdf, positions, device, repeats) -> 
         row.faces = sum(int(faces.shape[0]) for _, faces in result)
     else:
         row.faces = sum(mesh.num_faces for mesh in result)
-    row.ms = _median_ms(lambda: extractor.extract(grid, sdf, positions), device, repeats)
+    row.ms = median_ms(lambda: extractor.extract(grid, sdf, positions), device, 2, repeats)
     return row
 
 
@@ -141,13 +122,7 @@ def format_table(rows: list[Row], baselines: dict[str, float]) -> str:
         lines.append(
             (row.grid, row.backend, row.device, f"{row.ms:.2f}", str(row.faces), f"{ratio:.1f}x")
         )
-    widths = [max(len(line[i]) for line in lines) for i in range(len(header) - 1)]
-    return "\n".join(
-        "  ".join(cell.ljust(w) for cell, w in zip(line[:-1], widths, strict=True))
-        + "  "
-        + line[-1]
-        for line in lines
-    )
+    return text_table(lines)
 
 
 @click.command("extract")

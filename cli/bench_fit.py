@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+import functools
 import statistics
 import time
 
 import click
-import torch
 
-from md_cli.devices import pick_device, pick_extractor, pick_renderer
+from md_cli.bench_report import sync, text_table
+from md_cli.devices import make_fitter, pick_device
 from md_cli.options import ManyValues
+from md_cli.progress import shape_bar
 from mdcore import registry
-from mdcore.fit import PRESETS, Fitter, fit_config, make_target
+from mdcore.fit import PRESETS, fit_config, make_target
 from mdcore.mesh import Mesh
 from mdcore.shapes import make_instance
 
@@ -33,6 +35,10 @@ def procedural_meshes(family: str, n: int, seed: int) -> list[Mesh]:
 def command(res, count, batch, family, preset, device, renderer, extractor, seed) -> None:
     """Fit N procedural shapes per setting; print seconds per shape and median chamfer.
 
+    Each grid first runs a short warm-up fit (caches, kernel compilation), then every
+    batch size fits the same N shapes; s/shape is the wall time over N, CUDA synchronised.
+    ratio is the median chamfer over the median chamfer with offsets at zero.
+
     \b
     Example:
       md bench fit --res 32 64 --n 8
@@ -41,44 +47,39 @@ def command(res, count, batch, family, preset, device, renderer, extractor, seed
     run_device = pick_device(device)
     meshes = procedural_meshes(family, count, seed)
     config = fit_config(preset)
-    rows = []
-    for r in res:
-        grid = registry.get("grid", "bcc")(resolution=r)
-        fitter = Fitter(
-            grid,
-            registry.get("extractor", pick_extractor(extractor, run_device))(),
-            registry.get("renderer", pick_renderer(renderer, run_device))(device=run_device),
-            config,
-            run_device,
-        )
-        for b in batch:
-            chamfers, unfitted = [], []
-            began = time.perf_counter()
-            for start in range(0, count, b):
-                targets = [make_target(m, config, run_device) for m in meshes[start : start + b]]
-                for result in fitter.fit(targets):
-                    chamfers.append(result.chamfer)
-                    unfitted.append(result.chamfer_unfitted)
-            if run_device.type == "cuda":
-                torch.cuda.synchronize(run_device)
-            seconds = (time.perf_counter() - began) / count
-            rows.append(
-                (
-                    grid.key,
-                    b,
-                    str(run_device),
-                    seconds,
-                    1 / seconds,
-                    statistics.median(chamfers),
-                    statistics.median(unfitted),
-                )
+    steps = config.iters_sdf + config.iters_offsets
+    lines = [("grid", "batch", "device", "s/shape", "shapes/s", "chamfer", "unfitted", "ratio")]
+    with shape_bar(len(res) * len(batch) * count, "bench fit") as bar:
+        for r in res:
+            grid = registry.get("grid", "bcc")(resolution=r)
+            warm = fit_config(preset, iters_sdf=2, iters_offsets=2)
+            make_fitter(grid, warm, run_device, renderer, extractor).fit(
+                [make_target(meshes[0], warm, run_device)]
             )
-    click.echo(
-        f"{'grid':<8} {'batch':>5} {'device':<7} {'s/shape':>8} {'shapes/s':>8} "
-        f"{'chamfer':>10} {'unfitted':>10} {'ratio':>6}"
-    )
-    for key, b, dev, sec, rate, cd, cd0 in rows:
-        click.echo(
-            f"{key:<8} {b:>5} {dev:<7} {sec:>8.3f} {rate:>8.3f} {cd:>10.3e} {cd0:>10.3e} "
-            f"{cd / cd0:>6.2f}"
-        )
+            fitter = make_fitter(grid, config, run_device, renderer, extractor)
+            for b in batch:
+                chamfers, unfitted = [], []
+                began = time.perf_counter()
+                for start in range(0, count, b):
+                    chunk = meshes[start : start + b]
+                    targets = [make_target(m, config, run_device) for m in chunk]
+                    on_step = functools.partial(bar.update, len(chunk) / steps)
+                    for result in fitter.fit(targets, on_step=on_step):
+                        chamfers.append(result.chamfer)
+                        unfitted.append(result.chamfer_unfitted)
+                sync(run_device)
+                seconds = (time.perf_counter() - began) / count
+                cd, cd0 = statistics.median(chamfers), statistics.median(unfitted)
+                lines.append(
+                    (
+                        grid.key,
+                        str(b),
+                        str(run_device),
+                        f"{seconds:.3f}",
+                        f"{1 / seconds:.3f}",
+                        f"{cd:.3e}",
+                        f"{cd0:.3e}",
+                        f"{cd / cd0:.2f}",
+                    )
+                )
+    click.echo(text_table(lines))

@@ -11,7 +11,6 @@ import re
 import statistics
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import click
@@ -19,6 +18,7 @@ import torch
 from tqdm import tqdm
 
 import mdcore
+from md_cli.bench_report import median_ms, sync, text_table
 from md_cli.devices import pick_device
 from md_cli.options import ManyValues
 from mdcore.cameras import fixed_cameras
@@ -88,24 +88,6 @@ class Row:
     note: str = ""
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def _median_ms(run: Callable[[], object], device: torch.device, warmup: int, repeats: int):
-    for _ in range(warmup):
-        run()
-    times = []
-    for _ in range(repeats):
-        _sync(device)
-        start = time.perf_counter()
-        run()
-        _sync(device)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times) * 1e3
-
-
 def _backward_ms(renderer: Renderer, mesh: Mesh, cameras, size, layers, device, warmup, repeats):
     verts = mesh.verts.detach().requires_grad_(True)
     graded = Mesh(verts, mesh.faces)
@@ -113,10 +95,10 @@ def _backward_ms(renderer: Renderer, mesh: Mesh, cameras, size, layers, device, 
     for i in range(warmup + repeats):
         out = renderer.render(graded, cameras, size, layers)
         loss = out.depth.sum() + out.mask.sum() + out.normal.sum()
-        _sync(device)
+        sync(device)
         start = time.perf_counter()
         loss.backward()
-        _sync(device)
+        sync(device)
         if i >= warmup:
             times.append(time.perf_counter() - start)
         verts.grad = None
@@ -143,8 +125,8 @@ def time_backend(
     except MdError as exc:
         row.note = f"skipped: {exc}"
         return row
-    row.raster_ms = _median_ms(lambda: renderer.rasterize(job), device, warmup, repeats)
-    row.forward_ms = _median_ms(
+    row.raster_ms = median_ms(lambda: renderer.rasterize(job), device, warmup, repeats)
+    row.forward_ms = median_ms(
         lambda: renderer.render(mesh, cameras, size, layers), device, warmup, repeats
     )
     row.backward_ms = _backward_ms(renderer, mesh, cameras, size, layers, device, warmup, repeats)
@@ -174,13 +156,7 @@ def format_table(rows: list[Row], device: torch.device) -> str:
                 ratio,
             )
         )
-    widths = [max(len(line[i]) for line in lines) for i in range(len(header))]
-    return "\n".join(
-        "  ".join(cell.ljust(w) for cell, w in zip(line[:-1], widths, strict=True))
-        + "  "
-        + line[-1]
-        for line in lines
-    )
+    return text_table(lines)
 
 
 @click.command("render")

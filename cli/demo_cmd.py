@@ -7,10 +7,10 @@ from pathlib import Path
 
 import click
 
-from md_cli.devices import pick_device, pick_renderer
+from md_cli.devices import make_fitter, pick_device
 from md_cli.progress import shape_bar
 from mdcore import registry
-from mdcore.fit import Fitter, fit_config
+from mdcore.fit import fit_config
 from mdcore.fit_dataset import find_sources, fit_dataset
 from mdcore.mesh_cleanup import CleanupConfig
 from mdcore.mesh_io import save_mesh
@@ -46,13 +46,7 @@ def command(out: Path, family: str, count: int, res: int, device: str) -> None:
     click.echo(f"1/3 wrote {count} {family} meshes to {shapes}")
 
     grid = registry.get("grid", "bcc")(resolution=res)
-    fitter = Fitter(
-        grid,
-        registry.get("extractor", "marching-tets")(),
-        registry.get("renderer", pick_renderer("auto", run_device))(device=run_device),
-        fit_config("fast"),
-        run_device,
-    )
+    fitter = make_fitter(grid, fit_config("fast"), run_device)
     with shape_bar(count, "fit") as bar:
         summary = fit_dataset(find_sources([shapes]), out / "grids", fitter, on_progress=bar.update)
     click.echo(

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from md_cli.devices import pick_device, pick_extractor, pick_renderer
+from md_cli.devices import make_fitter, pick_device
 from md_cli.progress import shape_bar
 from mdcore import registry
 from mdcore.fit import PRESETS, fit_config
@@ -50,8 +50,6 @@ def command(
       md fit chairs --out chair-grids --res 32 --batch 4
       md fit shapenet/03001627 --out grids --device cuda --batch 16 --shard 0/4
     """
-    from mdcore.fit import Fitter
-
     run_device = pick_device(device)
     tet_grid = registry.get("grid", grid)(resolution=int(res) if res.isdigit() else res)
     config = fit_config(preset, init=init)
@@ -59,13 +57,7 @@ def command(
         first = round(iters * config.iters_sdf / (config.iters_sdf + config.iters_offsets))
         config = fit_config(preset, init=init, iters_sdf=first, iters_offsets=iters - first)
     sources = Shard.parse(shard or _default_shard()).select(find_sources(inputs))
-    fitter = Fitter(
-        tet_grid,
-        registry.get("extractor", pick_extractor(extractor, run_device))(),
-        registry.get("renderer", pick_renderer(renderer, run_device))(device=run_device),
-        config,
-        run_device,
-    )
+    fitter = make_fitter(tet_grid, config, run_device, renderer=renderer, extractor=extractor)
     with shape_bar(len(sources), "fit") as bar:
 
         def show(summary):
@@ -78,8 +70,6 @@ def command(
         summary = fit_dataset(
             sources, out, fitter, batch=batch, on_shape=show, on_progress=bar.update
         )
-        bar.n = len(sources)
-        bar.refresh()
     if preview and summary.fitted_records:
         from mdcore.preview import write_fit_preview
 

@@ -86,7 +86,7 @@ def test_bench_fit_prints_a_row_per_setting(cli):
         cli, "bench", "fit", "--res", "12", "16", "--n", "1", "--preset", "fast", "--device", "cpu"
     )
     assert result.exit_code == 0
-    header, *rows = result.output.strip().splitlines()
+    header, *rows = result.stdout.strip().splitlines()
     assert header.split()[:3] == ["grid", "batch", "device"]
     assert [r.split()[0] for r in rows] == ["bcc-12", "bcc-16"]
     for row in rows:
