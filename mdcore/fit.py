@@ -116,11 +116,62 @@ def initial_sdf(grid: TetGrid, targets: Sequence[Target], config: FitConfig) -> 
     verts = grid.verts.to(device)
     rows = []
     for target in targets:
-        inside = winding_numbers(verts, target.mesh.verts, target.mesh.faces) > 0.5
         distance = (verts - target.points[nearest(verts, target.points)]).norm(dim=1)
+        inside = inside_vertices(grid, target.mesh, distance)
         steps = (distance / grid.spacing).clamp(max=1.0)
         rows.append(torch.where(inside, -steps, steps).clamp_min_(-1.0))
     return torch.stack(rows)
+
+
+def inside_vertices(
+    grid: TetGrid, mesh: Mesh, distance: torch.Tensor, samples: int = 16
+) -> torch.Tensor:
+    """[V] bool: the mesh's generalised winding number exceeds 0.5 at each grid vertex.
+
+    The winding number costs V x F, minutes on the CPU for a 20k-face mesh at R=64, so it
+    is evaluated exactly only near the surface. A grid edge whose ends both lie farther than
+    half its length (plus a margin for the sampled ``distance``) cannot cross the surface, so
+    the far vertices fall into regions of one side each; ``samples`` random vertices of a
+    region decide it, and a region whose samples disagree (a hole lets the winding number
+    drift) is evaluated whole.
+
+    :param distance: [V] distance of each grid vertex to points sampled on the surface.
+    """
+    import numpy as np
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    verts = grid.verts.to(distance.device)
+    a, b = grid.edges.to(distance.device).unbind(1)
+    band = (verts[a] - verts[b]).norm(dim=1).max() / 2 + 2 * grid.spacing
+    far = (distance > band).cpu().numpy()
+    ends = grid.edges.numpy()
+    joined = ends[far[ends[:, 0]] & far[ends[:, 1]]]
+    graph = coo_matrix(
+        (np.ones(len(joined), dtype=np.int8), (joined[:, 0], joined[:, 1])),
+        shape=(grid.num_verts, grid.num_verts),
+    )
+    regions, region = connected_components(graph, directed=False)
+
+    # up to `samples` random far vertices per region: rank within region after a shuffle
+    shuffled = np.random.default_rng(0).permutation(np.flatnonzero(far))
+    by_region = shuffled[np.argsort(region[shuffled], kind="stable")]
+    _, first, inverse = np.unique(region[by_region], return_index=True, return_inverse=True)
+    picked = by_region[np.arange(len(by_region)) - first[inverse] < samples]
+    votes = _winding_inside(verts[torch.as_tensor(picked, device=verts.device)], mesh)
+    votes = votes.cpu().numpy()
+    yes = np.bincount(region[picked], weights=votes, minlength=regions)
+    asked = np.bincount(region[picked], minlength=regions)
+    decided = far & ((yes == 0) | (yes == asked))[region]
+
+    inside = torch.as_tensor(decided & (yes > 0)[region])
+    exact = torch.as_tensor(np.flatnonzero(~decided))
+    inside[exact] = _winding_inside(verts[exact.to(verts.device)], mesh).cpu()
+    return inside.to(distance.device)
+
+
+def _winding_inside(points: torch.Tensor, mesh: Mesh) -> torch.Tensor:
+    return winding_numbers(points, mesh.verts, mesh.faces) > 0.5
 
 
 def sdf_edge_regulariser(grid: TetGrid, sdf: torch.Tensor) -> torch.Tensor:

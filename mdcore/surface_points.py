@@ -111,7 +111,7 @@ def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def winding_numbers(
-    points: torch.Tensor, verts: torch.Tensor, faces: torch.Tensor, chunk: int = 2**16
+    points: torch.Tensor, verts: torch.Tensor, faces: torch.Tensor, chunk: int = 2**19
 ) -> torch.Tensor:
     """Generalised winding number of a triangle soup at each point (Jacobson et al. 2013).
 
@@ -121,12 +121,12 @@ def winding_numbers(
     :param points: [P, 3].
     :param verts: [N, 3].
     :param faces: [F, 3] int64.
-    :param chunk: point-triangle pairs evaluated at once (bounds memory).
+    :param chunk: point-triangle pairs evaluated at once (about 200 bytes of temporaries each).
     :returns: [P] winding numbers.
     """
     corners = verts[faces].to(points.dtype)  # [F, 3, 3]
     per_block = max(1, chunk // max(1, faces.shape[0]))
-    total = []
+    total = [points.new_zeros(0)]
     for start in range(0, points.shape[0], per_block):
         d = corners[None] - points[start : start + per_block, None, None]  # [p, F, 3, 3]
         a, b, c = d[:, :, 0], d[:, :, 1], d[:, :, 2]

@@ -122,3 +122,39 @@ def test_sources_named_after_their_relative_paths(tmp_path):
     save_mesh(trimesh.creation.box([0.2] * 3), nested / "model_normalized.obj")
     (source,) = find_sources([tmp_path])
     assert source.record == "03001627--abc--models--model_normalized.safetensors"
+
+
+def open_box() -> Mesh:
+    """A box with its top removed: a hole the winding number leaks through."""
+    box = trimesh.creation.box([0.6, 0.6, 0.6])
+    keep = box.face_normals[:, 1] < 0.5
+    return Mesh.from_trimesh(trimesh.Trimesh(box.vertices, box.faces[keep], process=False))
+
+
+@pytest.mark.parametrize("shape", ["chair", "mug", "blob", "open box"])
+def test_banded_inside_test_equals_the_full_winding_number(shape, monkeypatch):
+    from mdcore import fit as fit_module
+    from mdcore.shapes import make_instance
+    from mdcore.surface_points import nearest, winding_numbers
+
+    grid = get("grid", "bcc")(resolution=24)
+    if shape in ("chair", "mug"):
+        mesh = Mesh.from_trimesh(make_instance(shape, 0, 1)[0])
+    else:
+        mesh = blob() if shape == "blob" else open_box()
+    target = make_target(mesh, CONFIG, torch.device("cpu"))
+    distance = (grid.verts - target.points[nearest(grid.verts, target.points)]).norm(dim=1)
+    evaluated = []
+    exact = fit_module._winding_inside
+
+    def counting(points, mesh):
+        evaluated.append(points.shape[0])
+        return exact(points, mesh)
+
+    monkeypatch.setattr(fit_module, "_winding_inside", counting)
+    banded = fit_module.inside_vertices(grid, target.mesh, distance)
+    full = winding_numbers(grid.verts, target.mesh.verts, target.mesh.faces) > 0.5
+    assert torch.equal(banded, full)
+    assert 0 < full.sum() < grid.num_verts
+    if shape != "open box":
+        assert sum(evaluated) < 0.6 * grid.num_verts  # the far field was decided by samples

@@ -81,3 +81,8 @@ def test_batched_sampling_keeps_each_mesh_apart():
     other = torch.rand(3, 500, 3, dtype=torch.float64)
     rows = torch.stack([chamfer(points[i], other[i]) for i in range(3)])
     assert torch.allclose(chamfer(points, other), rows)
+
+
+def test_winding_numbers_of_no_points_is_empty():
+    verts = torch.eye(3)
+    assert winding_numbers(torch.zeros(0, 3), verts, torch.tensor([[0, 1, 2]])).shape == (0,)
