@@ -141,11 +141,10 @@ def inside_vertices(
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    verts = grid.verts.to(distance.device)
-    a, b = grid.edges.to(distance.device).unbind(1)
-    band = (verts[a] - verts[b]).norm(dim=1).max() / 2 + 2 * grid.spacing
-    far = (distance > band).cpu().numpy()
     ends = grid.edges.numpy()
+    longest = float((grid.verts[grid.edges[:, 0]] - grid.verts[grid.edges[:, 1]]).norm(dim=1).max())
+    far = (distance > longest / 2 + 2 * grid.spacing).cpu().numpy()
+    verts = grid.verts.to(distance.device)
     joined = ends[far[ends[:, 0]] & far[ends[:, 1]]]
     graph = coo_matrix(
         (np.ones(len(joined), dtype=np.int8), (joined[:, 0], joined[:, 1])),
