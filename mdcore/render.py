@@ -259,29 +259,67 @@ def edge_function(a: torch.Tensor, b: torch.Tensor, p: torch.Tensor) -> torch.Te
     )
 
 
-def face_adjacency(faces: torch.Tensor) -> torch.Tensor:
+def edge_planes(
+    corners: torch.Tensor, origin: tuple[torch.Tensor, torch.Tensor], *, depth: bool = True
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each triangle's edge and inverse-depth planes about ``origin``, and its signed double area.
+
+    Edge j (joining corners j+1 and j+2) is ``e_j = e_j(origin) + a_j dx + b_j dy``, flipped
+    to be >= 0 inside whatever the winding; the inverse depth interpolates 1/z with
+    screen-space barycentrics (exact under perspective). The rasterizers evaluate these at
+    pixel centres (the warp kernel writes the same expressions in the same order); the
+    silhouette walk evaluates the edge planes along pixel segments. Computed and returned
+    one component per row, so that every operation runs on contiguous [...] arrays.
+
+    :param corners: [..., 3, 3] screen ``(x, y, depth)`` of the corners.
+    :param origin: ``(x, y)``, each [...]: where the planes are written about (the
+        rasterizers: the centre of the bounding box's first pixel).
+    :param depth: also the inverse-depth plane; without it, 9 rows.
+    :returns: ``([12, ...] e0 e1 e2 a0 b0 a1 b1 a2 b2 1/z d/dx d/dy, [...] area)``.
+    """
+    x, y, z = corners.movedim((-1, -2), (0, 1)).contiguous()  # each [3 (corner), ...]
+    ux, uy = x[[1, 2, 0]], y[[1, 2, 0]]  # corner j+1 of edge j
+    wx, wy = x[[2, 0, 1]], y[[2, 0, 1]]  # corner j+2
+    e = (ux - origin[0]) * (wy - origin[1]) - (uy - origin[1]) * (wx - origin[0])
+    area = e[0] + e[1] + e[2]
+    sign = torch.where(area < 0, -1.0, 1.0)
+    e = sign * e
+    a = sign * (uy - wy)
+    b = sign * (wx - ux)
+    steps = torch.stack([a, b], dim=1).flatten(0, 1)  # a0 b0 a1 b1 a2 b2
+    if not depth:
+        return torch.cat([e, steps]), area
+    scale = 1.0 / (sign * area)
+    iz = 1.0 / z
+
+    def plane(c: torch.Tensor) -> torch.Tensor:
+        return (c[0] * iz[0] + c[1] * iz[1] + c[2] * iz[2]) * scale
+
+    return torch.cat([e, steps, torch.stack([plane(e), plane(a), plane(b)])]), area
+
+
+def face_adjacency(faces: torch.Tensor, num_verts: int | None = None) -> torch.Tensor:
     """[F, 3] int64 face across the edge opposite each corner; -1 at boundary or non-manifold.
 
-    Edge j of a face joins its corners j+1 and j+2.
+    Edge j of a face joins its corners j+1 and j+2. Written without host syncs when
+    ``num_verts`` (more than the largest vertex index) is given.
     """
     num = faces.shape[0]
     if num == 0:
         return torch.empty(0, 3, dtype=torch.int64, device=faces.device)
     a = faces[:, [1, 2, 0]].reshape(-1)
     b = faces[:, [2, 0, 1]].reshape(-1)
-    base = int(faces.max()) + 1
-    key = torch.minimum(a, b) * base + torch.maximum(a, b)
-    sorted_key, order = torch.sort(key)
-    new_run = torch.ones_like(sorted_key, dtype=torch.bool)
-    new_run[1:] = sorted_key[1:] != sorted_key[:-1]
-    run = torch.cumsum(new_run, 0) - 1
-    pair = (torch.bincount(run)[run] == 2) & ~new_run  # second half-edge of a 2-face edge
-    second = order[pair]
-    first = order[pair.nonzero()[:, 0] - 1]
-    adjacency = torch.full((3 * num,), -1, dtype=torch.int64, device=faces.device)
-    adjacency[first] = second // 3
-    adjacency[second] = first // 3
-    return adjacency.reshape(num, 3)
+    base = num_verts if num_verts is not None else int(faces.max()) + 1
+    sorted_key, order = torch.sort(torch.minimum(a, b) * base + torch.maximum(a, b))
+    # half-edges i, i+1 of the sorted list are a 2-face edge when their run has length 2
+    joined = torch.nn.functional.pad(sorted_key[1:] == sorted_key[:-1], (1, 1))
+    pair = joined[1:-1] & ~joined[:-2] & ~joined[2:]
+    first, second = order[:-1], order[1:]
+    spare = 3 * num  # unpaired half-edges write into one spare slot, dropped below
+    adjacency = torch.full((3 * num + 1,), -1, dtype=torch.int64, device=faces.device)
+    adjacency.scatter_(0, torch.where(pair, first, spare), torch.where(pair, second // 3, -1))
+    adjacency.scatter_(0, torch.where(pair, second, spare), torch.where(pair, first // 3, -1))
+    return adjacency[:-1].reshape(num, 3)
 
 
 def corner_edges(corners: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
@@ -363,18 +401,16 @@ def silhouette_mask(
     views, layers = tri_id.shape[1:3]
     covered = tri_id >= 0
     coverage = covered.to(screen.dtype).reshape(-1)
-    starts = []
-    for dim in (-1, -2):  # horizontal pairs (x, x+1), then vertical pairs (y, y+1)
+    lead = torch.zeros((2, *covered.shape), dtype=torch.bool, device=covered.device)
+    for kind, dim in enumerate((-1, -2)):  # horizontal pairs (x, x+1), vertical (y, y+1)
         size = covered.shape[dim]
-        lead = torch.zeros_like(covered)
-        lead.narrow(dim, 0, size - 1).copy_(
+        lead[kind].narrow(dim, 0, size - 1).copy_(
             covered.narrow(dim, 0, size - 1) != covered.narrow(dim, 1, size - 1)
         )
-        starts.append(lead.reshape(-1).nonzero()[:, 0])
-    first = torch.cat(starts)
+    kind, first = lead.reshape(2, -1).nonzero().unbind(-1)  # the one host sync here
     if first.numel() == 0:
         return coverage.reshape(tri_id.shape)
-    vertical = torch.arange(first.numel(), device=first.device) >= starts[0].numel()
+    vertical = kind == 1
     second = first + torch.where(vertical, width, 1)
     first_covered = coverage[first] > 0
     inside = torch.where(first_covered, first, second)
@@ -382,29 +418,35 @@ def silhouette_mask(
     view = inside // (width * height * layers) % views
     p = _pixel_centres(inside, width, height, screen.dtype)
     q = _pixel_centres(outside, width, height, screen.dtype)
+    num_verts = screen.shape[1]
     with torch.no_grad():
         face, edge, found = _walk_to_silhouette(
             screen.detach(),
             packed.faces,
-            face_adjacency(packed.faces),
+            face_adjacency(packed.faces, num_verts),
             view,
             tri_id.reshape(-1)[inside],
             p,
             q,
             steps,
+            compact=screen.device.type == "cpu",
         )
-    ends = packed.faces[face[:, None], torch.stack([(edge + 1) % 3, (edge + 2) % 3], dim=-1)]
-    segment = screen[view[:, None], ends]  # [P, 2, 3]: the crossed edge a -> b
+    flat_faces = packed.faces.reshape(-1)
+    ends = torch.stack(
+        [flat_faces[face * 3 + (edge + 1) % 3], flat_faces[face * 3 + (edge + 2) % 3]]
+    )
+    segment = screen.reshape(-1, 3)[view * num_verts + ends]  # [2, P, 3]: the crossed edge a -> b
+    a, b = segment[0], segment[1]
     with torch.no_grad():
-        delta = (segment[:, 1] - segment[:, 0]).abs()
+        delta = (b - a).abs()
         keep = found & ((delta[:, 1] >= delta[:, 0]) != vertical)
-    segment, p, q = segment[keep], p[keep], q[keep]
-    a, b = segment[:, 0], segment[:, 1]
+    # every pair is computed and the others weighted out: no host sync, and the dropped
+    # pairs get a unit denominator so that no inf or NaN reaches the gradients
     e_p = edge_function(a, b, p)
     e_q = edge_function(a, b, q)
-    alpha = e_p / (e_p - e_q)
-    coverage = coverage.index_add(0, inside[keep], -torch.relu(0.5 - alpha))
-    coverage = coverage.index_add(0, outside[keep], torch.relu(alpha - 0.5))
+    alpha = e_p / torch.where(keep, e_p - e_q, 1.0)
+    coverage = coverage.index_add(0, inside, torch.where(keep, -torch.relu(0.5 - alpha), 0.0))
+    coverage = coverage.index_add(0, outside, torch.where(keep, torch.relu(alpha - 0.5), 0.0))
     return coverage.clamp(0.0, 1.0).reshape(tri_id.shape)
 
 
@@ -424,60 +466,77 @@ def _walk_to_silhouette(
     p: torch.Tensor,
     q: torch.Tensor,
     steps: int,
+    *,
+    compact: bool,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Follow segments p -> q across faces to the first silhouette edge.
 
-    Each step works on the segments still walking only (most stop in the first step), with
-    flat row gathers: 2-D advanced indexing is several times slower on the CPU.
+    Edge planes, orientations and silhouette edges are tabulated once per (view, face), so
+    a step is a few gathers and elementwise ops on the segments. ``compact`` drops finished
+    segments after each step (fastest on the CPU, where most stop in the first step, at one
+    host sync per step); otherwise every step runs on all segments with a mask and no sync,
+    which is what a GPU, bound by launches and syncs, wants. Both give the same result.
 
+    :param view, face, p, q: [P], [P], [P, 2], [P, 2]: each segment's view, starting face and
+        pixel centres.
     :returns: ``(face, edge, found)``, each [P]: the face whose edge ``edge`` (opposite that
         corner) is crossed, and whether one was found.
     """
-    num_verts = screen.shape[1]
-    xy = screen[..., :2].reshape(-1, 2)
-    flat_adjacency = adjacency.reshape(-1)
+    views, num_verts = screen.shape[:2]
+    num_faces = faces.shape[0]
+    base = torch.arange(views, device=faces.device)[:, None, None]
+    corner_rows = (base * num_verts + faces).reshape(-1)
+    corners = screen.reshape(-1, 3).index_select(0, corner_rows).reshape(views, -1, 3, 3)
+    origins = corners[..., 0, :2].reshape(-1, 2).t().contiguous()  # [2, K*F]
+    planes, area = edge_planes(corners, tuple(origins.reshape(2, views, -1)), depth=False)
+    orientation = torch.sign(area)  # [K, F]; 0 for a degenerate face: its planes vanish
+    planes = (planes * orientation.abs()).reshape(9, -1)
+    across = adjacency.clamp_min(0)
+    next_row = (base * num_faces + across).reshape(-1)  # the face across, same view
+    facing = orientation.reshape(-1)
+    silhouette = (adjacency < 0).reshape(1, -1) | (
+        facing.index_select(0, next_row).reshape(views, -1)
+        != orientation.repeat_interleave(3, dim=1)
+    )
+    silhouette = silhouette.reshape(-1)
 
-    def edges_and_orientation(rows: torch.Tensor, current: torch.Tensor):
-        """[A, 2, 3] edge functions at p and q, and [A, 1] orientation (+-1, 0 degenerate)."""
-        corner = view[rows, None] * num_verts + faces.index_select(0, current)
-        c = xy.index_select(0, corner.reshape(-1)).reshape(-1, 1, 3, 2)
-        d = c - ends.index_select(0, rows)  # [A, 2 (p, q), 3, 2]
-        u, w = d.roll(-1, dims=2), d.roll(-2, dims=2)  # corners j+1, j+2 of edge j
-        e = u[..., 0] * w[..., 1] - u[..., 1] * w[..., 0]
-        # the three edge functions sum to twice the signed area wherever the point is
-        return e, torch.sign(e[:, 0].sum(dim=-1, keepdim=True))
-
-    ends = torch.stack([p, q], dim=1)[:, :, None, :]  # [P, 2 (p, q), 1, 2]
+    ends = torch.stack([p, q]).movedim(-1, 1)  # [2 (p, q), 2 (x, y), P]
     count = face.shape[0]
-    out_face = face.clone()
+    row = view * num_faces + face  # (view, face) row of the tables
+    out_row = row.clone()
     out_edge = torch.zeros(count, dtype=torch.int64, device=face.device)
     found = torch.zeros(count, dtype=torch.bool, device=face.device)
-    rows = torch.arange(count, device=face.device)  # the segments still walking
-    current = face
-    entered = torch.zeros(count, 1, dtype=screen.dtype, device=face.device)
-    e, orientation = edges_and_orientation(rows, current)
+    walking = torch.arange(count, device=face.device)  # compact: the segments still walking
+    active = torch.ones(count, dtype=torch.bool, device=face.device)  # masked: the same
+    entered = torch.zeros(count, dtype=screen.dtype, device=face.device)
     for _ in range(steps):
-        e = e * orientation[:, None]  # >= 0 inside
-        fall = e[:, 0] - e[:, 1]  # > 0 for the edges the segment leaves through
-        alpha = torch.where(fall > 0, e[:, 0] / fall, torch.inf)
-        exit_alpha, exit_edge = torch.maximum(alpha, entered).min(dim=-1)
-        lost = exit_alpha >= 1.0  # the face reaches q: no crossing to find
-        neighbour = flat_adjacency[current * 3 + exit_edge]
-        following = neighbour.clamp_min(0)
-        e, next_orientation = edges_and_orientation(rows, following)
-        silhouette = (neighbour < 0) | (next_orientation != orientation)[:, 0]
-        hit = silhouette & ~lost
-        # rows are distinct, so these are plain scatters; one host sync per step (nonzero)
-        out_face[rows] = torch.where(hit, current, out_face[rows])
-        out_edge[rows] = torch.where(hit, exit_edge, out_edge[rows])
-        found[rows] = found[rows] | hit
-        walking = (~(silhouette | lost)).nonzero()[:, 0]
-        if walking.numel() == 0:
-            break
-        rows, current = rows[walking], following[walking]
-        e, orientation = e[walking], next_orientation[walking]
-        entered = exit_alpha[walking, None]
-    return out_face, out_edge, found
+        t = planes.index_select(1, row)  # [9, A]
+        d = (ends.index_select(2, walking) if compact else ends) - origins.index_select(1, row)
+        e = t[None, 0:3] + d[:, 0:1] * t[None, 3:9:2] + d[:, 1:2] * t[None, 4:9:2]  # [2, 3, A]
+        fall = e[0] - e[1]  # > 0 for the edges the segment leaves through; e >= 0 inside
+        alpha = torch.where(fall > 0, e[0] / fall, torch.inf)
+        exit_alpha, exit_edge = torch.maximum(alpha, entered).min(dim=0)
+        slot = row * 3 + exit_edge
+        crossing = exit_alpha < 1.0  # else the face reaches q: no crossing to find
+        at_silhouette = silhouette[slot]
+        hit = crossing & at_silhouette
+        if compact:
+            out_row[walking] = torch.where(hit, row, out_row[walking])
+            out_edge[walking] = torch.where(hit, exit_edge, out_edge[walking])
+            found[walking] = hit
+            going = (crossing & ~at_silhouette).nonzero()[:, 0]
+            if going.numel() == 0:
+                break
+            walking, slot, entered = walking[going], slot[going], exit_alpha[going]
+        else:
+            hit &= active
+            out_row = torch.where(hit, row, out_row)
+            out_edge = torch.where(hit, exit_edge, out_edge)
+            found |= hit
+            active &= crossing & ~at_silhouette
+            entered = exit_alpha
+        row = next_row[slot]
+    return out_row - view * num_faces, out_edge, found
 
 
 def shade(

@@ -19,6 +19,7 @@ from mdcore.render import (
     KEY_NONE,
     RasterJob,
     Renderer,
+    edge_planes,
     keys_to_ids,
     peel_threshold,
 )
@@ -58,7 +59,7 @@ def _instances(job: RasterJob) -> _Instances:
     y1 = torch.floor(ys.amax(dim=-1) - 0.5).clamp_max(job.height - 1.0)
     box_width = x1 - x0 + 1.0
     box_height = y1 - y0 + 1.0
-    planes, area = edge_planes(corners, torch.stack([x0 + 0.5, y0 + 0.5], dim=-1))
+    planes, area = edge_planes(corners, (x0 + 0.5, y0 + 0.5))
     ok = (zs >= job.near).all(dim=-1) & (box_width > 0.0) & (box_height > 0.0)  # NaN fails
     ok &= area != 0.0  # degenerate in screen space
     box_width = torch.where(ok, box_width, 0.0).long()
@@ -70,41 +71,8 @@ def _instances(job: RasterJob) -> _Instances:
     face = torch.arange(faces, device=device).expand(views, faces)
     first = (image * job.height + y0) * job.width + x0
     ints = torch.stack([first.reshape(-1), box_width.reshape(-1), face.reshape(-1)])
-    floats = planes.reshape(-1, 12).t().contiguous()  # columns gather contiguously
+    floats = planes.reshape(12, -1)  # rows gather contiguously
     return _Instances(floats, ints, counts, counts.cumsum(0))
-
-
-def edge_planes(corners: torch.Tensor, origin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The planes :func:`_fragments` evaluates, and the signed double area.
-
-    Edge j (joining corners j+1 and j+2) is ``e_j = e_j(origin) + a_j dx + b_j dy``, flipped
-    to be >= 0 inside whatever the winding; the inverse depth interpolates 1/z with
-    screen-space barycentrics (exact under perspective). The warp kernel evaluates the same
-    expressions in the same order.
-
-    :param corners: [..., 3, 3] screen ``(x, y, depth)`` of the corners.
-    :param origin: [..., 2] the centre of the bounding box's first pixel.
-    :returns: ``([..., 12] e0 e1 e2 a0 b0 a1 b1 a2 b2 1/z d/dx d/dy, [...] area)``.
-    """
-    u = corners[..., [1, 2, 0], :2]
-    w = corners[..., [2, 0, 1], :2]
-    du = u - origin[..., None, :]
-    dw = w - origin[..., None, :]
-    e = du[..., 0] * dw[..., 1] - du[..., 1] * dw[..., 0]
-    area = e[..., 0] + e[..., 1] + e[..., 2]
-    sign = torch.where(area < 0, -1.0, 1.0)[..., None]
-    scale = 1.0 / (sign[..., 0] * area)
-    e = sign * e
-    a = sign * (u[..., 1] - w[..., 1])
-    b = sign * (w[..., 0] - u[..., 0])
-    iz = 1.0 / corners[..., 2]
-
-    def plane(c: torch.Tensor) -> torch.Tensor:
-        return (c[..., 0] * iz[..., 0] + c[..., 1] * iz[..., 1] + c[..., 2] * iz[..., 2]) * scale
-
-    steps = torch.stack([a, b], dim=-1).flatten(-2)  # a0 b0 a1 b1 a2 b2
-    planes = torch.cat([e, steps, torch.stack([plane(e), plane(a), plane(b)], dim=-1)], dim=-1)
-    return planes, area
 
 
 def _chunks(instances: _Instances, cap: int) -> list[tuple[int, int, int]]:

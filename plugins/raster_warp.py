@@ -64,7 +64,7 @@ def _depth_test_kernel():
         y1 = wp.min(wp.floor(wp.max(wp.max(a[1], b[1]), c[1]) - 0.5), float(height) - 1.0)
         if not (x1 - x0 + 1.0 > 0.0 and y1 - y0 + 1.0 > 0.0):
             return
-        # the planes of md_plugins.raster_torch.edge_planes, term for term
+        # the planes of mdcore.render.edge_planes, term for term
         ox = x0 + 0.5
         oy = y0 + 0.5
         e0 = edge(b, c, ox, oy)

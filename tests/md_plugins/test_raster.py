@@ -111,7 +111,8 @@ def test_cuda_render_matches_cpu_with_gradients():
     cams = random_cameras(3, radius=1.6, generator=torch.Generator().manual_seed(8))
     results = []
     for device in ("cpu", "cuda"):
-        verts = [m.verts.to(device).requires_grad_(True) for m in meshes]
+        # a fresh leaf per device: .to('cpu') would return the mesh's own tensor
+        verts = [m.verts.detach().to(device, copy=True).requires_grad_(True) for m in meshes]
         out = TorchRasterizer(device).render(
             [Mesh(v, m.faces.to(device)) for v, m in zip(verts, meshes, strict=True)], cams, 48
         )

@@ -9,11 +9,13 @@ import torch
 import trimesh
 
 from md_plugins.raster_torch import TorchRasterizer
+from mdcore import render
 from mdcore.cameras import look_at
 from mdcore.errors import MdError
 from mdcore.mesh import Mesh
 from mdcore.render import (
     BACKGROUND_DEPTH,
+    SILHOUETTE_STEPS,
     broadcast_cameras,
     default_renderer,
     face_adjacency,
@@ -21,6 +23,7 @@ from mdcore.render import (
     pack_meshes,
     project_packed,
     shade,
+    silhouette_mask,
 )
 
 FOV = 40.0
@@ -233,6 +236,28 @@ def test_face_adjacency():
     assert shared <= set(faces[adjacency[f, j]].tolist())
     open_quad = square(0.5).faces
     assert face_adjacency(open_quad).tolist() == [[-1, 1, -1], [-1, -1, 0]]
+    assert torch.equal(face_adjacency(faces, num_verts=len(ball.vertices) + 7), adjacency)
+    # an edge of three faces is non-manifold: no neighbour across it
+    fan = torch.tensor([[0, 1, 2], [1, 0, 3], [0, 1, 4], [2, 1, 5]])
+    assert face_adjacency(fan).tolist() == [[3, -1, -1], [-1, -1, -1], [-1, -1, -1], [-1, -1, 0]]
+
+
+def test_silhouette_walk_gives_the_same_mask_with_and_without_compaction(monkeypatch):
+    ball = trimesh.creation.icosphere(4, radius=0.5)
+    verts = torch.as_tensor(ball.vertices, dtype=torch.float32)
+    bump = torch.rand(len(verts), 1, generator=torch.Generator().manual_seed(3))
+    bumpy = Mesh(verts * (1 + 0.08 * bump), torch.as_tensor(ball.faces))
+    renderer = TorchRasterizer()
+    cams = look_at(torch.tensor([[0.0, 0.0, 2.0], [1.5, 0.8, 0.6]]), fov_deg=FOV)
+    packed, screen, job = renderer.prepare([bumpy, cube()], cams, 96, layers=2)
+    ids = renderer.rasterize(job)
+    compacted = silhouette_mask(packed, screen, ids, SILHOUETTE_STEPS)
+    walk = render._walk_to_silhouette
+    monkeypatch.setattr(render, "_walk_to_silhouette", lambda *a, compact: walk(*a, compact=False))
+    masked = silhouette_mask(packed, screen, ids, SILHOUETTE_STEPS)
+    soft = (compacted > 0) & (compacted < 1)
+    assert soft.sum() > 300  # the walk found many silhouette crossings
+    assert torch.equal(compacted, masked)
 
 
 def test_shade_lambertian():
