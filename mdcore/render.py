@@ -268,8 +268,9 @@ def edge_planes(
     to be >= 0 inside whatever the winding; the inverse depth interpolates 1/z with
     screen-space barycentrics (exact under perspective). The rasterizers evaluate these at
     pixel centres (the warp kernel writes the same expressions in the same order); the
-    silhouette walk evaluates the edge planes along pixel segments. Computed and returned
-    one component per row, so that every operation runs on contiguous [...] arrays.
+    silhouette walk evaluates the edge planes along pixel segments. A degenerate triangle
+    (area 0) gets zero edge planes. Computed and returned one component per row, so that
+    every operation runs on contiguous [...] arrays.
 
     :param corners: [..., 3, 3] screen ``(x, y, depth)`` of the corners.
     :param origin: ``(x, y)``, each [...]: where the planes are written about (the
@@ -278,24 +279,21 @@ def edge_planes(
     :returns: ``([12, ...] e0 e1 e2 a0 b0 a1 b1 a2 b2 1/z d/dx d/dy, [...] area)``.
     """
     x, y, z = corners.movedim((-1, -2), (0, 1)).contiguous()  # each [3 (corner), ...]
-    ux, uy = x[[1, 2, 0]], y[[1, 2, 0]]  # corner j+1 of edge j
-    wx, wy = x[[2, 0, 1]], y[[2, 0, 1]]  # corner j+2
-    e = (ux - origin[0]) * (wy - origin[1]) - (uy - origin[1]) * (wx - origin[0])
+    xy = torch.stack([x, y])
+    u = xy[:, [1, 2, 0]] - torch.stack(origin)[:, None]  # corner j+1 of edge j, about origin
+    w = xy[:, [2, 0, 1]] - torch.stack(origin)[:, None]  # corner j+2
+    e = u[0] * w[1] - u[1] * w[0]
     area = e[0] + e[1] + e[2]
-    sign = torch.where(area < 0, -1.0, 1.0)
+    sign = torch.sign(area)  # 0 makes a degenerate triangle's planes vanish
     e = sign * e
-    a = sign * (uy - wy)
-    b = sign * (wx - ux)
+    a = sign * (u[1] - w[1])
+    b = sign * (w[0] - u[0])
     steps = torch.stack([a, b], dim=1).flatten(0, 1)  # a0 b0 a1 b1 a2 b2
     if not depth:
         return torch.cat([e, steps]), area
-    scale = 1.0 / (sign * area)
-    iz = 1.0 / z
-
-    def plane(c: torch.Tensor) -> torch.Tensor:
-        return (c[0] * iz[0] + c[1] * iz[1] + c[2] * iz[2]) * scale
-
-    return torch.cat([e, steps, torch.stack([plane(e), plane(a), plane(b)])]), area
+    c = torch.stack([e, a, b]) * (1.0 / z)  # [3 (plane), 3 (corner), ...]
+    inverse = (c[:, 0] + c[:, 1] + c[:, 2]) * (1.0 / (sign * area))
+    return torch.cat([e, steps, inverse]), area
 
 
 def face_adjacency(faces: torch.Tensor, num_verts: int | None = None) -> torch.Tensor:
@@ -416,11 +414,10 @@ def silhouette_mask(
     inside = torch.where(first_covered, first, second)
     outside = torch.where(first_covered, second, first)
     view = inside // (width * height * layers) % views
-    p = _pixel_centres(inside, width, height, screen.dtype)
-    q = _pixel_centres(outside, width, height, screen.dtype)
+    p, q = _pixel_centres(torch.stack([inside, outside]), width, height, screen.dtype)
     num_verts = screen.shape[1]
     with torch.no_grad():
-        face, edge, found = _walk_to_silhouette(
+        crossed = _walk_to_silhouette(
             screen.detach(),
             packed.faces,
             face_adjacency(packed.faces, num_verts),
@@ -431,19 +428,16 @@ def silhouette_mask(
             steps,
             compact=screen.device.type == "cpu",
         )
-    flat_faces = packed.faces.reshape(-1)
-    ends = torch.stack(
-        [flat_faces[face * 3 + (edge + 1) % 3], flat_faces[face * 3 + (edge + 2) % 3]]
-    )
-    segment = screen.reshape(-1, 3)[view * num_verts + ends]  # [2, P, 3]: the crossed edge a -> b
-    a, b = segment[0], segment[1]
+    edge_verts = packed.faces[:, [1, 2, 2, 0, 0, 1]].reshape(-1, 2)  # half-edge j: j+1 -> j+2
+    ends = edge_verts.index_select(0, crossed.clamp_min(0)) + (view * num_verts)[:, None]
+    segment = screen.reshape(-1, 3).index_select(0, ends.t().reshape(-1)).reshape(2, -1, 3)
+    a, b = segment[0], segment[1]  # [P, 3] each: the crossed edge a -> b
     with torch.no_grad():
         delta = (b - a).abs()
-        keep = found & ((delta[:, 1] >= delta[:, 0]) != vertical)
+        keep = (crossed >= 0) & ((delta[:, 1] >= delta[:, 0]) != vertical)
     # every pair is computed and the others weighted out: no host sync, and the dropped
     # pairs get a unit denominator so that no inf or NaN reaches the gradients
-    e_p = edge_function(a, b, p)
-    e_q = edge_function(a, b, q)
+    e_p, e_q = edge_function(a, b, torch.stack([p, q]))
     alpha = e_p / torch.where(keep, e_p - e_q, 1.0)
     coverage = coverage.index_add(0, inside, torch.where(keep, -torch.relu(0.5 - alpha), 0.0))
     coverage = coverage.index_add(0, outside, torch.where(keep, torch.relu(alpha - 0.5), 0.0))
@@ -468,7 +462,7 @@ def _walk_to_silhouette(
     steps: int,
     *,
     compact: bool,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> torch.Tensor:
     """Follow segments p -> q across faces to the first silhouette edge.
 
     Edge planes, orientations and silhouette edges are tabulated once per (view, face), so
@@ -479,8 +473,8 @@ def _walk_to_silhouette(
 
     :param view, face, p, q: [P], [P], [P, 2], [P, 2]: each segment's view, starting face and
         pixel centres.
-    :returns: ``(face, edge, found)``, each [P]: the face whose edge ``edge`` (opposite that
-        corner) is crossed, and whether one was found.
+    :returns: [P] int64 half-edge ``3 * face + j`` crossed (edge j of that face, opposite its
+        corner j), -1 where none was found within ``steps`` faces.
     """
     views, num_verts = screen.shape[:2]
     num_faces = faces.shape[0]
@@ -489,13 +483,12 @@ def _walk_to_silhouette(
     corners = screen.reshape(-1, 3).index_select(0, corner_rows).reshape(views, -1, 3, 3)
     origins = corners[..., 0, :2].reshape(-1, 2).t().contiguous()  # [2, K*F]
     planes, area = edge_planes(corners, tuple(origins.reshape(2, views, -1)), depth=False)
-    orientation = torch.sign(area)  # [K, F]; 0 for a degenerate face: its planes vanish
-    planes = (planes * orientation.abs()).reshape(9, -1)
+    planes = planes.reshape(9, -1)
+    orientation = torch.sign(area)  # [K, F]
     across = adjacency.clamp_min(0)
     next_row = (base * num_faces + across).reshape(-1)  # the face across, same view
-    facing = orientation.reshape(-1)
     silhouette = (adjacency < 0).reshape(1, -1) | (
-        facing.index_select(0, next_row).reshape(views, -1)
+        orientation.reshape(-1).index_select(0, next_row).reshape(views, -1)
         != orientation.repeat_interleave(3, dim=1)
     )
     silhouette = silhouette.reshape(-1)
@@ -503,9 +496,7 @@ def _walk_to_silhouette(
     ends = torch.stack([p, q]).movedim(-1, 1)  # [2 (p, q), 2 (x, y), P]
     count = face.shape[0]
     row = view * num_faces + face  # (view, face) row of the tables
-    out_row = row.clone()
-    out_edge = torch.zeros(count, dtype=torch.int64, device=face.device)
-    found = torch.zeros(count, dtype=torch.bool, device=face.device)
+    crossed = torch.full((count,), -1, dtype=torch.int64, device=face.device)  # in K*F*3
     walking = torch.arange(count, device=face.device)  # compact: the segments still walking
     active = torch.ones(count, dtype=torch.bool, device=face.device)  # masked: the same
     entered = torch.zeros(count, dtype=screen.dtype, device=face.device)
@@ -519,24 +510,19 @@ def _walk_to_silhouette(
         slot = row * 3 + exit_edge
         crossing = exit_alpha < 1.0  # else the face reaches q: no crossing to find
         at_silhouette = silhouette[slot]
-        hit = crossing & at_silhouette
+        going = crossing & ~at_silhouette
         if compact:
-            out_row[walking] = torch.where(hit, row, out_row[walking])
-            out_edge[walking] = torch.where(hit, exit_edge, out_edge[walking])
-            found[walking] = hit
-            going = (crossing & ~at_silhouette).nonzero()[:, 0]
+            crossed[walking] = torch.where(crossing & at_silhouette, slot, -1)
+            going = going.nonzero()[:, 0]
             if going.numel() == 0:
                 break
             walking, slot, entered = walking[going], slot[going], exit_alpha[going]
         else:
-            hit &= active
-            out_row = torch.where(hit, row, out_row)
-            out_edge = torch.where(hit, exit_edge, out_edge)
-            found |= hit
-            active &= crossing & ~at_silhouette
+            crossed = torch.where(active & crossing & at_silhouette, slot, crossed)
+            active &= going
             entered = exit_alpha
         row = next_row[slot]
-    return out_row - view * num_faces, out_edge, found
+    return torch.where(crossed >= 0, crossed - view * (3 * num_faces), -1)
 
 
 def shade(

@@ -10,6 +10,7 @@ Candidates are processed in chunks of about ``max_candidates`` (see :class:`Torc
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -52,16 +53,18 @@ class _Instances:
 def _instances(job: RasterJob) -> _Instances:
     views, faces = job.views, job.faces.shape[0]
     corners = job.screen[:, job.faces]  # [K, F, 3, 3]
-    xs, ys, zs = corners.unbind(-1)
-    x0 = torch.ceil(xs.amin(dim=-1) - 0.5).clamp_min(0.0)
-    x1 = torch.floor(xs.amax(dim=-1) - 0.5).clamp_max(job.width - 1.0)
-    y0 = torch.ceil(ys.amin(dim=-1) - 0.5).clamp_min(0.0)
-    y1 = torch.floor(ys.amax(dim=-1) - 0.5).clamp_max(job.height - 1.0)
-    box_width = x1 - x0 + 1.0
-    box_height = y1 - y0 + 1.0
+    xy = corners[..., :2]
+    low = torch.ceil(xy.amin(dim=-2) - 0.5).clamp_min(0.0)  # [K, F, 2] first pixel x, y
+    high = torch.floor(xy.amax(dim=-2) - 0.5)
+    high = torch.stack(
+        [high[..., 0].clamp_max(job.width - 1.0), high[..., 1].clamp_max(job.height - 1.0)], dim=-1
+    )
+    box = high - low + 1.0
+    x0, y0 = low.unbind(-1)
+    box_width, box_height = box.unbind(-1)
     planes, area = edge_planes(corners, (x0 + 0.5, y0 + 0.5))
-    ok = (zs >= job.near).all(dim=-1) & (box_width > 0.0) & (box_height > 0.0)  # NaN fails
-    ok &= area != 0.0  # degenerate in screen space
+    # NaN fails every comparison; area 0 is degenerate in screen space
+    ok = (corners[..., 2] >= job.near).all(dim=-1) & (box > 0.0).all(dim=-1) & (area != 0.0)
     box_width = torch.where(ok, box_width, 0.0).long()
     counts = (box_width * torch.where(ok, box_height, 0.0).long()).reshape(-1)
     device = job.screen.device
@@ -91,6 +94,14 @@ def _chunks(instances: _Instances, cap: int) -> list[tuple[int, int, int]]:
     return [(a, b, n) for a, b, n in zip(cuts[:-1], cuts[1:], sizes, strict=True) if n > 0]
 
 
+def _gather_columns(table: torch.Tensor, which: torch.Tensor) -> Sequence[torch.Tensor]:
+    """Rows of ``table[:, which]`` ([R, T] -> R tensors [M]): row by row on the CPU, where
+    that is about twice as fast as one 2-D gather; one gather (one launch) elsewhere."""
+    if table.device.type == "cpu":
+        return [row.index_select(0, which) for row in table]
+    return table.index_select(1, which)
+
+
 def _fragments(
     job: RasterJob, instances: _Instances, first: int, stop: int, candidates: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -103,12 +114,11 @@ def _fragments(
     )
     starts = instances.ends - instances.counts
     local = torch.arange(candidates, device=device) - (starts[which] - starts[first])
-    # one 1-D gather per plane coefficient: much faster on the CPU than a 2-D gather
-    origin, box_width, face = (row.index_select(0, which) for row in instances.ints)
+    origin, box_width, face = _gather_columns(instances.ints, which)
     dy = local // box_width
     dx = local - dy * box_width
     fx, fy = dx.float(), dy.float()
-    p = [row.index_select(0, which) for row in instances.floats]
+    p = _gather_columns(instances.floats, which)
     e0 = p[0] + p[3] * fx + p[4] * fy
     e1 = p[1] + p[5] * fx + p[6] * fy
     e2 = p[2] + p[7] * fx + p[8] * fy
