@@ -259,6 +259,15 @@ def edge_function(a: torch.Tensor, b: torch.Tensor, p: torch.Tensor) -> torch.Te
     )
 
 
+def view_corners(screen: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """[K, F, 3, 3] screen corners of every face in every view, from [K, V, 3] and [F, 3]
+    (one flat row gather: about twice as fast on the CPU as ``screen[:, faces]``)."""
+    views, num_verts = screen.shape[:2]
+    base = torch.arange(views, device=faces.device)[:, None, None] * num_verts
+    rows = (base + faces).reshape(-1)
+    return screen.reshape(-1, 3).index_select(0, rows).reshape(views, -1, 3, 3)
+
+
 def edge_planes(
     corners: torch.Tensor, origin: tuple[torch.Tensor, torch.Tensor], *, depth: bool = True
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -280,8 +289,9 @@ def edge_planes(
     """
     x, y, z = corners.movedim((-1, -2), (0, 1)).contiguous()  # each [3 (corner), ...]
     xy = torch.stack([x, y])
-    u = xy[:, [1, 2, 0]] - torch.stack(origin)[:, None]  # corner j+1 of edge j, about origin
-    w = xy[:, [2, 0, 1]] - torch.stack(origin)[:, None]  # corner j+2
+    o = torch.stack(origin)[:, None]
+    u = xy[:, [1, 2, 0]] - o  # corner j+1 of edge j, about origin
+    w = xy[:, [2, 0, 1]] - o  # corner j+2
     e = u[0] * w[1] - u[1] * w[0]
     area = e[0] + e[1] + e[2]
     sign = torch.sign(area)  # 0 makes a degenerate triangle's planes vanish
@@ -476,11 +486,10 @@ def _walk_to_silhouette(
     :returns: [P] int64 half-edge ``3 * face + j`` crossed (edge j of that face, opposite its
         corner j), -1 where none was found within ``steps`` faces.
     """
-    views, num_verts = screen.shape[:2]
+    views = screen.shape[0]
     num_faces = faces.shape[0]
     base = torch.arange(views, device=faces.device)[:, None, None]
-    corner_rows = (base * num_verts + faces).reshape(-1)
-    corners = screen.reshape(-1, 3).index_select(0, corner_rows).reshape(views, -1, 3, 3)
+    corners = view_corners(screen, faces)
     origins = corners[..., 0, :2].reshape(-1, 2).t().contiguous()  # [2, K*F]
     planes, area = edge_planes(corners, tuple(origins.reshape(2, views, -1)), depth=False)
     planes = planes.reshape(9, -1)

@@ -23,6 +23,7 @@ from mdcore.render import (
     edge_planes,
     keys_to_ids,
     peel_threshold,
+    view_corners,
 )
 
 
@@ -52,7 +53,7 @@ class _Instances:
 
 def _instances(job: RasterJob) -> _Instances:
     views, faces = job.views, job.faces.shape[0]
-    corners = job.screen[:, job.faces]  # [K, F, 3, 3]
+    corners = view_corners(job.screen, job.faces)  # [K, F, 3, 3]
     xy = corners[..., :2]
     low = torch.ceil(xy.amin(dim=-2) - 0.5).clamp_min(0.0)  # [K, F, 2] first pixel x, y
     high = torch.floor(xy.amax(dim=-2) - 0.5)
