@@ -13,13 +13,13 @@ from mdcore.errors import MdError
 
 #: modules whose ``command`` joins the group, in ``md --help`` order
 COMMAND_MODULES: tuple[str, ...] = (
-    "md_cli.shapes_cmd",
-    "md_cli.fit_cmd",
-    "md_cli.extract_cmd",
-    "md_cli.render_cmd",
-    "md_cli.bench_cmd",
-    "md_cli.plugins_cmd",
-    "md_cli.demo_cmd",
+    "md_cli.commands.shapes",
+    "md_cli.commands.fit",
+    "md_cli.commands.extract",
+    "md_cli.commands.render",
+    "md_cli.commands.bench",
+    "md_cli.commands.plugins",
+    "md_cli.commands.demo",
 )
 
 

@@ -31,3 +31,31 @@ class ManyValues(click.Option):
                     previous(v, state)
 
             option.process = process
+
+
+def _to_device(ctx: click.Context, param: click.Parameter, value: str):
+    from md_cli.devices import pick_device
+
+    return pick_device(value)
+
+
+#: ``--device``, the same text in every verb; the command receives a ``torch.device``
+device_option = click.option(
+    "--device",
+    default="auto",
+    show_default=True,
+    callback=_to_device,
+    help="auto (the local CUDA device if there is one, else cpu), cpu, cuda or cuda:N.",
+)
+
+
+def component_option(kind: str, flag: str | None = None, **kwargs):
+    """``--<kind>`` naming a registered component; ``auto`` lets the registry pick for the
+    device (``mdcore.registry.pick``)."""
+    return click.option(
+        flag or f"--{kind}",
+        default="auto",
+        show_default=True,
+        help=f"a registered {kind} (md plugins lists them), or auto.",
+        **kwargs,
+    )

@@ -25,7 +25,8 @@ hookimpl = pluggy.HookimplMarker(PROJECT)
 def md_register_grids(register: Register) -> None:
     """Register tetrahedral grid factories.
 
-    A grid factory is called as ``factory(resolution: int) -> TetGrid``.
+    A grid factory is called as ``factory(resolution: int) -> TetGrid``
+    (:class:`mdcore.protocols.GridFactory`).
 
     :param register: call ``register(name, factory, *, description="")`` once per grid.
     """
@@ -36,7 +37,8 @@ def md_register_extractors(register: Register) -> None:
     """Register surface extractors.
 
     A factory is called with no arguments and returns an object with
-    ``extract(grid, sdf [B,V], positions [B,V,3]) -> list[Mesh]``.
+    ``extract(grid, sdf [B,V], positions [B,V,3]) -> list[Mesh]``
+    (:class:`mdcore.protocols.ExtractorFactory`, :class:`mdcore.protocols.Extractor`).
 
     :param register: call ``register(name, factory, *, description="")`` once per extractor.
     """
@@ -47,7 +49,8 @@ def md_register_renderers(register: Register) -> None:
     """Register differentiable rasterizers.
 
     A factory is called as ``factory(device=None)`` and returns an object with
-    ``render(meshes, cameras, size, layers=2) -> RenderOutput``.
+    ``render(meshes, cameras, size, layers=2) -> RenderOutput``
+    (:class:`mdcore.protocols.RendererFactory`, :class:`mdcore.protocols.Renderer`).
 
     :param register: call ``register(name, factory, *, description="")`` once per renderer.
     """
@@ -58,7 +61,9 @@ def md_register_denoisers(register: Register) -> None:
     """Register denoiser networks.
 
     A factory is called as ``factory(grid, config)`` and returns an ``nn.Module`` with
-    ``forward(x [B,V,4], t [B]) -> eps [B,V,4]``.
+    ``forward(x [B,V,4], t [B]) -> eps [B,V,4]``; it carries ``config_class``, the
+    :class:`mdcore.diffusion.denoiser.DenoiserConfig` with its presets
+    (:class:`mdcore.protocols.DenoiserFactory`, :class:`mdcore.protocols.Denoiser`).
 
     :param register: call ``register(name, factory, *, description="")`` once per denoiser.
     """
@@ -68,9 +73,10 @@ def md_register_denoisers(register: Register) -> None:
 def md_register_samplers(register: Register) -> None:
     """Register reverse-process samplers.
 
-    A factory is called as ``factory(schedule)`` and returns an object with
+    A factory is called as ``factory(schedule, **options)`` and returns an object with
     ``set_timesteps(n)``, ``timesteps`` and ``step(model_output, t, x, *, noise=None,
-    generator=None) -> x_prev``.
+    generator=None) -> x_prev`` (:class:`mdcore.protocols.SamplerFactory`,
+    :class:`mdcore.protocols.Sampler`).
 
     :param register: call ``register(name, factory, *, description="")`` once per sampler.
     """
@@ -81,7 +87,8 @@ def md_register_shapes(register: Register) -> None:
     """Register procedural shape families for ``md shapes``.
 
     A factory is called as ``factory(rng: numpy.random.Generator) -> (trimesh.Trimesh, dict)``
-    and returns one mesh with the parameters that made it.
+    and returns one mesh with the parameters that made it
+    (:class:`mdcore.protocols.ShapeFamily`).
 
     :param register: call ``register(name, factory, *, description="")`` once per family.
     """

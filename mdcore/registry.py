@@ -1,7 +1,9 @@
 """The plugin registry: discovery, a typed ``register`` per component kind, and look-up.
 
-Built-in implementations (``md_plugins``) are registered first, through the same hooks a
-third-party package uses; then entry points of group ``meshdiffusion``. A third-party plugin
+Built-in implementations are registered first, through the same hooks a third-party package
+uses: the module list that the entry point of group ``meshdiffusion.builtins`` names (md's own
+``md_plugins.BUILTIN_MODULES``; mdcore imports no plugin by name); then entry points of group
+``meshdiffusion``. A third-party plugin
 that fails to import or to register becomes one warning naming its distribution.
 """
 
@@ -25,6 +27,7 @@ if TYPE_CHECKING:
     import click
 
 ENTRY_POINT_GROUP = "meshdiffusion"
+BUILTIN_GROUP = "meshdiffusion.builtins"
 BUILTIN = "built-in"
 
 #: component kind -> the hook that registers it
@@ -82,6 +85,20 @@ class Register(Generic[F]):
         self._registry._add(Entry(self.kind, name, factory, description, self.provider))
 
 
+def builtin_modules() -> list[str]:
+    """The built-in plugin modules, in load order, from the ``meshdiffusion.builtins`` entry
+    points (each names a sequence of module names)."""
+    modules: list[str] = []
+    for ep in sorted(metadata.entry_points(group=BUILTIN_GROUP), key=lambda ep: ep.name):
+        modules.extend(ep.load())
+    if not modules:
+        raise PluginError(
+            "no built-in plugins found: meshdiffusion is not installed as a package; run "
+            "pip install -e . in the repository"
+        )
+    return modules
+
+
 def _disabled_from_env() -> frozenset[str]:
     raw = os.environ.get("MD_DISABLE_PLUGINS", "")
     return frozenset(part.strip() for part in raw.split(",") if part.strip())
@@ -91,7 +108,7 @@ class Registry:
     """Discovers plugins once, then answers ``get``, ``names`` and ``describe``.
 
     :param plugins: extra ``(name, object)`` plugins, registered after the built-ins.
-    :param builtins: load the ``md_plugins`` modules.
+    :param builtins: load the built-in modules (entry points of group ``meshdiffusion.builtins``).
     :param entry_points: load entry points of group ``meshdiffusion``.
     :param disabled: names to block; a plugin name (entry point, distribution or built-in
         module) drops the whole plugin, a component name drops that component. Defaults to
@@ -129,9 +146,7 @@ class Registry:
 
     def _discover(self) -> None:
         if self._builtins:
-            import md_plugins
-
-            for module_name in md_plugins.BUILTIN_MODULES:
+            for module_name in builtin_modules():
                 if module_name.rsplit(".", 1)[-1] in self.disabled:
                     continue
                 self._plug(module_name, importlib.import_module(module_name), BUILTIN)
@@ -226,6 +241,23 @@ class Registry:
         self._check_kind(kind)
         return sorted(self._entries[kind])
 
+    def pick(self, kind: str, name: str, device: Any) -> str:
+        """``name``, or for ``"auto"`` the component of ``kind`` to use on ``device``: among
+        those whose factory's ``supports(device)`` is true (a factory without it supports
+        every device), the one with the highest ``priority`` attribute (default 0), ties
+        broken by name. The registry names no component itself."""
+        if name != "auto":
+            return name
+        ranked = []
+        for found in self.names(kind):
+            factory = self.get(kind, found)
+            supports = getattr(factory, "supports", None)
+            if supports is None or supports(device):
+                ranked.append((-getattr(factory, "priority", 0), found))
+        if not ranked:
+            raise UnknownComponentError(f"no registered {kind} supports {device}")
+        return min(ranked)[1]
+
     def describe(self) -> dict[str, list[Entry]]:
         """Every kind with its entries, sorted by name."""
         self.load()
@@ -257,6 +289,11 @@ def get(kind: str, name: str) -> Callable[..., Any]:
 
 def names(kind: str) -> list[str]:
     return default().names(kind)
+
+
+def pick(kind: str, name: str, device: Any) -> str:
+    """:meth:`Registry.pick` on the default registry."""
+    return default().pick(kind, name, device)
 
 
 def describe() -> dict[str, list[Entry]]:

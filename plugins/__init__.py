@@ -1,11 +1,18 @@
-"""The built-in implementations, each module registered through the public hooks."""
+"""The built-in implementations, each module registered through the public hooks.
 
-#: modules the registry loads before any entry point, in this order
+One subpackage per component kind; the registry finds :data:`BUILTIN_MODULES` through this
+distribution's ``meshdiffusion.builtins`` entry point.
+"""
+
+#: modules the registry loads before any third-party entry point, in this order
 BUILTIN_MODULES: tuple[str, ...] = (
-    "md_plugins.bcc",
-    "md_plugins.marching_tets",
-    "md_plugins.marching_tets_warp",
-    "md_plugins.shapes",
-    "md_plugins.raster_torch",
-    "md_plugins.raster_warp",
+    "md_plugins.grids.bcc",
+    "md_plugins.extractors.marching_tets",
+    "md_plugins.extractors.marching_tets_warp",
+    "md_plugins.shapes.chair",
+    "md_plugins.shapes.table",
+    "md_plugins.shapes.lamp",
+    "md_plugins.shapes.mug",
+    "md_plugins.renderers.torch_raster",
+    "md_plugins.renderers.warp_raster",
 )

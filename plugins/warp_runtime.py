@@ -33,6 +33,17 @@ def import_warp(feature: str):
     return wp
 
 
+def warp_supports(device) -> bool:
+    """Whether warp imports and can launch kernels on the torch ``device``."""
+    try:
+        wp = import_warp("warp")
+    except Exception:  # warp missing or broken: the torch components serve instead
+        return False
+    if device.type == "cpu":
+        return True
+    return device.type == "cuda" and wp.is_cuda_available()
+
+
 class _without_driver_notice:
     """Drop warp's no-driver notice, written by C code straight to file descriptor 2 (so
     ``sys.stderr`` redirection cannot catch it); every other line it writes is passed on."""

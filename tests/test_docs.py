@@ -46,3 +46,18 @@ def test_hook_has_a_test_of_its_own(spec):
     from tests.mdcore import test_hooks
 
     assert callable(getattr(test_hooks, f"test_{spec.__name__}", None))
+
+
+COMPONENT_SPECS = [s for s in SPECS if s.__name__ != "md_register_commands"]
+
+
+@pytest.mark.parametrize("spec", COMPONENT_SPECS, ids=lambda s: s.__name__)
+def test_component_hook_points_to_existing_protocols(spec):
+    import re
+
+    from mdcore import protocols
+
+    named = re.findall(r":class:`mdcore\.protocols\.(\w+)`", inspect.getdoc(spec))
+    assert named, "the hook's docstring names no contract in mdcore.protocols"
+    for name in named:
+        assert name in protocols.__all__ and hasattr(protocols, name)

@@ -1,4 +1,4 @@
-"""The distribution installs exactly the four import packages of DESIGN.md."""
+"""The distribution installs exactly the four import packages of docs/architecture.md."""
 
 from __future__ import annotations
 
@@ -48,3 +48,4 @@ def test_wheel_holds_only_the_four_packages(tmp_path):
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry_points).decode()
     assert "md = md_cli.main:main" in text
+    assert "[meshdiffusion.builtins]" in text and "md_plugins:BUILTIN_MODULES" in text

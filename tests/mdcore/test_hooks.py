@@ -57,7 +57,7 @@ def test_md_register_extractors():
     meshes = (
         serve(Plugin())
         .get("extractor", "centroid")()
-        .extract(grid, torch.zeros(1, 4), grid.verts[None])
+        .extract(grid, torch.zeros(1, 4), grid.tensors().verts[None])
     )
     assert torch.allclose(meshes[0].verts, torch.full((1, 3), -0.25))
 

@@ -1,0 +1,1 @@
+"""``md bench`` subcommands, one module each, and the timing and table code they share."""

@@ -1,0 +1,1 @@
+"""The ``md`` verbs, one module each; each module has a click ``command``."""

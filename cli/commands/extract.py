@@ -1,0 +1,43 @@
+"""``md extract``: a grid record back to a mesh file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from md_cli.options import component_option
+from mdcore.geometry.cleanup import CleanupConfig
+from mdcore.geometry.mesh_io import save_mesh
+from mdcore.records.record import load_record, record_to_mesh
+
+
+@click.command("extract")
+@click.argument("record", type=click.Path(path_type=Path))
+@click.option(
+    "--output",
+    "-o",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Mesh file to write (.obj, .ply or .glb).",
+)
+@click.option(
+    "--postprocess/--raw",
+    default=True,
+    show_default=True,
+    help="Remove small parts and Laplacian-smooth (lambda 0.25, 5 steps).",
+)
+@component_option("extractor")
+def command(record: Path, output: Path, postprocess: bool, extractor: str) -> None:
+    """Turn a grid RECORD (.safetensors from md fit or md sample) into a mesh file.
+
+    \b
+    Example:
+      md extract grids/chair_0000.safetensors -o chair.obj
+      md extract grids/chair_0000.safetensors -o chair_raw.ply --raw
+    """
+    mesh = record_to_mesh(
+        load_record(record), extractor=extractor, cleanup=CleanupConfig() if postprocess else None
+    )
+    save_mesh(mesh, output)
+    click.echo(f"{output}: {mesh.num_verts} vertices, {mesh.num_faces} faces")

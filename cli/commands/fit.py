@@ -1,0 +1,87 @@
+"""``md fit``: meshes in, a dataset of grid records out."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import click
+
+from md_cli.options import component_option, device_option
+from md_cli.progress import shape_bar
+from mdcore import registry
+from mdcore.fit.config import PRESETS, fit_config
+from mdcore.fit.dataset import Shard, find_sources, fit_dataset
+from mdcore.fit.fitter import make_fitter
+
+
+def _default_shard() -> str:
+    """Under torchrun each process takes its own share."""
+    return f"{os.environ.get('RANK', '0')}/{os.environ.get('WORLD_SIZE', '1')}"
+
+
+@click.command("fit")
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--out", "-o", required=True, type=click.Path(path_type=Path), help="Dataset folder.")
+@component_option("grid")
+@click.option("--res", default="64", show_default=True, help="Grid resolution or preset.")
+@click.option("--preset", type=click.Choice(sorted(PRESETS)), default="default", show_default=True)
+@component_option("renderer")
+@component_option("extractor")
+@device_option
+@click.option(
+    "--batch", default=1, show_default=True, type=click.IntRange(1), help="Shapes at once."
+)
+@click.option("--iters", type=click.IntRange(2), help="Steps of both passes together.")
+@click.option("--init", type=click.Choice(["winding", "random"]), help="SDF initialisation.")
+@click.option("--shard", default=None, help="i/n: take every n-th shape from the i-th.")
+@click.option("--preview/--no-preview", default=True, help="Write preview.png of a few shapes.")
+def command(
+    inputs, out, grid, res, preset, renderer, extractor, device, batch, iters, init, shard, preview
+) -> None:
+    """Fit a tet grid to each mesh in INPUTS (files or folders, searched recursively).
+
+    Writes one .safetensors record per shape and manifest.jsonl to --out. A rerun skips
+    shapes already done; a bad mesh is recorded as failed and the run goes on; the exit
+    code is 1 if any shape failed.
+
+    \b
+    Example:
+      md shapes --family chair --n 20 --out chairs
+      md fit chairs --out chair-grids --res 32 --batch 4
+      md fit shapenet/03001627 --out grids --device cuda --batch 16 --shard 0/4
+    """
+    run_device = device
+    grid_name = registry.pick("grid", grid, device)
+    tet_grid = registry.get("grid", grid_name)(resolution=int(res) if res.isdigit() else res)
+    config = fit_config(preset, init=init)
+    if iters is not None:
+        first = round(iters * config.iters_sdf / (config.iters_sdf + config.iters_offsets))
+        config = fit_config(preset, init=init, iters_sdf=first, iters_offsets=iters - first)
+    sources = Shard.parse(shard or _default_shard()).select(find_sources(inputs))
+    fitter = make_fitter(tet_grid, config, run_device, renderer=renderer, extractor=extractor)
+    with shape_bar(len(sources), "fit") as bar:
+
+        def show(summary):
+            bar.set_postfix(
+                ok=summary.done,
+                failed=len(summary.failed),
+                median_chamfer=f"{summary.median_chamfer:.2e}",
+            )
+
+        summary = fit_dataset(
+            sources, out, fitter, batch=batch, on_shape=show, on_progress=bar.update
+        )
+    if preview and summary.fitted_records:
+        from mdcore.fit.dataset import write_fit_preview
+
+        write_fit_preview(summary.fitted_records[:4], out / "preview.png", device=run_device)
+    click.echo(
+        f"{summary.done} fitted, {summary.skipped} already done, {len(summary.failed)} failed; "
+        f"median chamfer {summary.median_chamfer:.3e}; "
+        f"{summary.seconds / max(1, summary.done):.1f} s per shape -> {out}"
+    )
+    for source, error in summary.failed:
+        click.echo(f"failed: {source}: {error}", err=True)
+    if summary.failed:
+        raise SystemExit(1)

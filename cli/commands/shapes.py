@@ -1,0 +1,120 @@
+"""``md shapes``: write a folder of procedural meshes of one family, with their parameters."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+
+from mdcore import registry
+from mdcore.atomic import atomic_write_text
+from mdcore.errors import MdError
+from mdcore.geometry.procedural import make_instance, split_for
+
+FORMATS = ("obj", "ply", "glb")
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.generic | np.ndarray):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON-serialisable")
+
+
+def _check_family(family: str) -> None:
+    known = registry.names("shape")
+    if family not in known:
+        raise MdError(
+            f"unknown shape family {family!r}; known families: {', '.join(known) or '(none)'}"
+        )
+
+
+@click.command("shapes")
+@click.option(
+    "--family", required=True, help="Shape family: any registered shape (see `md plugins`)."
+)
+@click.option(
+    "--n",
+    "count",
+    type=click.IntRange(min=1),
+    default=100,
+    show_default=True,
+    help="Number of meshes.",
+)
+@click.option(
+    "--seed",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="Dataset seed; instance i depends only on (seed, family, i).",
+)
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Output folder (created).",
+)
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(FORMATS),
+    default="obj",
+    show_default=True,
+    help="Mesh file format.",
+)
+@click.option(
+    "--test-fraction",
+    type=click.FloatRange(0.0, 1.0),
+    default=0.1,
+    show_default=True,
+    help="Expected share of instances marked split=test in params.jsonl.",
+)
+def command(family: str, count: int, seed: int, out: Path, fmt: str, test_fraction: float) -> None:
+    """Write --n procedural meshes of one --family into --out, with params.jsonl.
+
+    Files are <out>/<family>_<index:04d>.<format>, Y-up, normalised into [-0.45, 0.45]^3.
+    Each line of <out>/params.jsonl holds file, family, index, seed, split ("train" or
+    "test") and the instance's parameters. The same seed gives the same bytes, and
+    --n 10 and --n 100 share their first 10 meshes and splits.
+
+    \b
+    Example:
+      md shapes --family chair --n 100 --seed 0 --out data/chairs
+      md shapes --family mug --n 20 --format ply --test-fraction 0.2 --out data/mugs
+    """
+    from tqdm import tqdm
+
+    from mdcore.geometry.mesh_io import save_mesh
+
+    _check_family(family)
+    out.mkdir(parents=True, exist_ok=True)
+    lines = []
+    tests = 0
+    for index in tqdm(range(count), desc=f"md shapes {family}", unit="shape", file=sys.stderr):
+        mesh, params = make_instance(family, seed, index)
+        name = f"{family}_{index:04d}.{fmt}"
+        save_mesh(mesh, out / name)
+        split = split_for(seed, index, test_fraction)
+        tests += split == "test"
+        record = {
+            "file": name,
+            "family": family,
+            "index": index,
+            "seed": seed,
+            "split": split,
+            "params": params,
+        }
+        try:
+            lines.append(json.dumps(record, default=_jsonable, sort_keys=False))
+        except TypeError as exc:
+            raise MdError(
+                f"shape family {family!r} returned params that are not JSON: {exc}"
+            ) from None
+    atomic_write_text(out / "params.jsonl", "\n".join(lines) + "\n")
+    click.echo(
+        f"wrote {count} {family} meshes ({count - tests} train, {tests} test) and "
+        f"params.jsonl to {out}"
+    )

@@ -1,0 +1,1 @@
+"""Diffusion: schedule, step arithmetic, generation loop, conditioning."""

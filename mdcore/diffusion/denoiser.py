@@ -1,0 +1,119 @@
+"""The denoiser contract: the network protocol, its factory, and configs with named presets.
+
+A denoiser plugin registers a factory ``(grid, config) -> nn.Module`` whose ``forward`` maps
+noisy grids ``x`` [B, V, 4] (sdf, dx, dy, dz per grid vertex) and timesteps ``t`` [B] to the
+predicted noise ``eps`` [B, V, 4]. Samplers and training only ever see that shape; how a
+network looks at the grid (a dense lattice, the edge graph) is its own business.
+
+Configs are frozen dataclasses that round-trip through JSON (checkpoints store them in
+``config.json``), with presets (``paper``, ``small``, ``tiny``) as named field overrides.
+Torch is not imported here, so ``import mdcore`` stays torch-free.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol, Self, runtime_checkable
+
+from mdcore.errors import MdError
+
+if TYPE_CHECKING:
+    import torch
+    from torch import nn
+
+    from mdcore.geometry.tetgrid import TetGrid
+
+
+@dataclasses.dataclass(frozen=True)
+class DenoiserConfig:
+    """Base of the denoiser configs: subclasses declare fields (all with defaults) and
+    ``PRESETS``, a map from preset name to the field values it overrides."""
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
+    #: the preset a factory uses when it is given no config
+    DEFAULT_PRESET: ClassVar[str] = "small"
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> Self:
+        """The preset ``name`` with some fields replaced, e.g. ``preset("tiny", dropout=0.1)``."""
+        if name not in cls.PRESETS:
+            known = ", ".join(sorted(cls.PRESETS))
+            raise MdError(f"unknown {cls.__name__} preset {name!r}; known presets: {known}")
+        return cls.from_dict({**cls.PRESETS[name], **overrides})
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> Self:
+        """A config from ``values`` (as :meth:`to_dict` wrote them); unknown keys are an
+        error, missing ones take the field defaults, JSON lists become tuples again."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise MdError(
+                f"unknown {cls.__name__} field(s) {', '.join(unknown)}; "
+                f"known fields: {', '.join(sorted(known))}"
+            )
+        hints = typing.get_type_hints(cls)
+        return cls(**{key: _restore(hints[key], value) for key, value in values.items()})
+
+    @classmethod
+    def resolve(cls, config: DenoiserConfig | None) -> Self:
+        """``config`` itself, or the default preset for ``None``; another class is an error."""
+        if config is None:
+            return cls.preset(cls.DEFAULT_PRESET)
+        if not isinstance(config, cls):
+            raise MdError(
+                f"expected a {cls.__name__}, got {type(config).__name__}; build one with "
+                f"{cls.__name__}.preset(name) (presets: {', '.join(sorted(cls.PRESETS))})"
+            )
+        return config
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fields as JSON-safe values (tuples become lists)."""
+        return {f.name: _json_safe(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+
+def _restore(hint: Any, value: Any) -> Any:
+    """``value`` read back from JSON, as the field annotated ``hint`` holds it."""
+    if typing.get_origin(hint) is tuple and isinstance(value, list | tuple):
+        return tuple(value)
+    return value
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, tuple | list):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+@runtime_checkable
+class Denoiser(Protocol):
+    """A network that predicts the noise added to grids (an ``nn.Module`` in practice).
+
+    :ivar config: the config it was built with.
+    """
+
+    config: DenoiserConfig
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """Predict epsilon.
+
+        :param x: [B, V, 4] float noisy (sdf, dx, dy, dz) of every grid vertex.
+        :param t: [B] int64 timestep of each sample, in [0, T).
+        :returns: [B, V, 4] the predicted noise, same dtype as ``x``.
+        """
+        ...
+
+
+@runtime_checkable
+class DenoiserFactory(Protocol):
+    """What ``md_register_denoisers`` registers: called as ``factory(grid, config)``.
+
+    :ivar config_class: the :class:`DenoiserConfig` subclass the factory accepts.
+    """
+
+    config_class: type[DenoiserConfig]
+
+    def __call__(self, grid: TetGrid, config: DenoiserConfig | None = None) -> nn.Module:
+        """A :class:`Denoiser` for ``grid``; ``config=None`` means the default preset."""
+        ...

@@ -1,0 +1,1 @@
+"""Evaluation: distances between meshes and the generative metrics."""

@@ -1,0 +1,333 @@
+"""Fitting: optimise one tet-grid state per shape so its extracted surface matches the mesh.
+
+Two passes, as MeshDiffusion: (1) SDF values and offsets against rendered depth (two layers),
+silhouette and chamfer losses with the SDF edge regulariser; (2) SDFs frozen to their signs
+(±1), offsets only, same losses. Several shapes are optimised together (a batch) so that a
+GPU stays busy; every loss is a per-shape mean, so shapes do not interact.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+
+from mdcore.errors import MdError
+from mdcore.fit.config import FitConfig
+from mdcore.geometry.mesh import Mesh
+from mdcore.geometry.surface_points import (
+    chamfer,
+    nearest,
+    sample_surface,
+    sample_surfaces,
+    winding_numbers,
+)
+from mdcore.geometry.tetgrid import TetGrid
+
+
+@dataclass(eq=False)
+class Target:
+    """A normalised source mesh on the fitting device, with its reference point samples."""
+
+    mesh: Mesh
+    points: torch.Tensor  # [P, 3] pool of surface samples for chamfer
+
+
+@dataclass(eq=False)
+class FitResult:
+    sdf: torch.Tensor  # [V] ±1
+    deform: torch.Tensor  # [V, 3] in [-1, 1], 0 where no tet makes surface
+    chamfer: float
+    chamfer_unfitted: float
+    losses: dict[str, float] = field(default_factory=dict)
+
+
+def make_target(mesh: Mesh, config: FitConfig, device: torch.device) -> Target:
+    if mesh.num_faces == 0:
+        raise MdError("the mesh has no faces")
+    mesh = mesh.to(device)
+    generator = torch.Generator(device=device).manual_seed(config.seed)
+    points = sample_surface(mesh.verts, mesh.faces, 4 * config.eval_points, generator)
+    return Target(mesh, points)
+
+
+def initial_sdf(grid: TetGrid, targets: Sequence[Target], config: FitConfig) -> torch.Tensor:
+    """[B, V] starting SDF values in lattice steps, clamped to [-1, 1].
+
+    ``winding``: the sign from the source's generalised winding number at each grid vertex
+    and the magnitude from the distance to its surface, so the first extraction already lies
+    close to the shape; ``random``: small uniform noise, as the paper.
+    """
+    device = targets[0].points.device
+    if config.init == "random":
+        generator = torch.Generator(device=device).manual_seed(config.seed)
+        return (
+            torch.rand(len(targets), grid.num_verts, generator=generator, device=device) - 0.5
+        ) * 0.2
+    verts = grid.tensors(device).verts
+    rows = []
+    for target in targets:
+        distance = (verts - target.points[nearest(verts, target.points)]).norm(dim=1)
+        inside = inside_vertices(grid, target.mesh, distance)
+        steps = (distance / grid.spacing).clamp(max=1.0)
+        rows.append(torch.where(inside, -steps, steps).clamp_min_(-1.0))
+    return torch.stack(rows)
+
+
+def inside_vertices(
+    grid: TetGrid, mesh: Mesh, distance: torch.Tensor, samples: int = 16
+) -> torch.Tensor:
+    """[V] bool: the mesh's generalised winding number exceeds 0.5 at each grid vertex.
+
+    The winding number costs V x F, minutes on the CPU for a 20k-face mesh at R=64, so it
+    is evaluated exactly only near the surface. A grid edge whose ends both lie farther than
+    half its length (plus a margin for the sampled ``distance``) cannot cross the surface, so
+    the far vertices fall into regions of one side each; ``samples`` random vertices of a
+    region decide it, and a region whose samples disagree (a hole lets the winding number
+    drift) is evaluated whole.
+
+    :param distance: [V] distance of each grid vertex to points sampled on the surface.
+    """
+    import numpy as np
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    ends = grid.edges
+    on_cpu = grid.tensors("cpu")
+    longest = float(
+        (on_cpu.verts[on_cpu.edges[:, 0]] - on_cpu.verts[on_cpu.edges[:, 1]]).norm(dim=1).max()
+    )
+    far = (distance > longest / 2 + 2 * grid.spacing).cpu().numpy()
+    verts = grid.tensors(distance.device).verts
+    joined = ends[far[ends[:, 0]] & far[ends[:, 1]]]
+    graph = coo_matrix(
+        (np.ones(len(joined), dtype=np.int8), (joined[:, 0], joined[:, 1])),
+        shape=(grid.num_verts, grid.num_verts),
+    )
+    regions, region = connected_components(graph, directed=False)
+
+    # up to `samples` random far vertices per region: rank within region after a shuffle
+    shuffled = np.random.default_rng(0).permutation(np.flatnonzero(far))
+    by_region = shuffled[np.argsort(region[shuffled], kind="stable")]
+    _, first, inverse = np.unique(region[by_region], return_index=True, return_inverse=True)
+    picked = by_region[np.arange(len(by_region)) - first[inverse] < samples]
+    votes = _winding_inside(verts[torch.as_tensor(picked, device=verts.device)], mesh)
+    votes = votes.cpu().numpy()
+    yes = np.bincount(region[picked], weights=votes, minlength=regions)
+    asked = np.bincount(region[picked], minlength=regions)
+    decided = far & ((yes == 0) | (yes == asked))[region]
+
+    inside = torch.as_tensor(decided & (yes > 0)[region])
+    exact = torch.as_tensor(np.flatnonzero(~decided))
+    inside[exact] = _winding_inside(verts[exact.to(verts.device)], mesh).cpu()
+    return inside.to(distance.device)
+
+
+def _winding_inside(points: torch.Tensor, mesh: Mesh) -> torch.Tensor:
+    return winding_numbers(points, mesh.verts, mesh.faces) > 0.5
+
+
+def sdf_edge_regulariser(grid: TetGrid, sdf: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy pulling each end of a sign-changing edge towards the other end's sign.
+
+    nvdiffrec's regulariser: it charges every surface crossing, so spurious ones (floaters,
+    internal sheets) that the image losses do not see are removed.
+
+    :param sdf: [B, V].
+    :returns: scalar.
+    """
+    edges = grid.tensors(sdf.device).edges
+    a, b = sdf[:, edges[:, 0]], sdf[:, edges[:, 1]]
+    crossing = (a > 0) != (b > 0)
+    if not bool(crossing.any()):
+        return sdf.new_zeros(())
+    a, b = a[crossing], b[crossing]
+    return F.binary_cross_entropy_with_logits(
+        a, (b > 0).to(a.dtype)
+    ) + F.binary_cross_entropy_with_logits(b, (a > 0).to(b.dtype))
+
+
+def surface_vertices(grid: TetGrid, sdf: torch.Tensor) -> torch.Tensor:
+    """[B, V] bool: vertices of tets whose corners do not all share one sign."""
+    tets = grid.tensors(sdf.device).tets
+    signs = sdf[:, tets] > 0  # [B, T, 4]
+    crossing = signs.any(dim=2) & ~signs.all(dim=2)
+    used = torch.zeros_like(sdf, dtype=torch.bool)
+    index = tets[None].expand(sdf.shape[0], -1, -1)[crossing]  # [N, 4]
+    batch = torch.arange(sdf.shape[0], device=sdf.device)[:, None].expand_as(crossing)[crossing]
+    used[batch[:, None].expand_as(index), index] = True
+    return used
+
+
+class Fitter:
+    """Fits batches of shapes on one grid with one extractor and one renderer.
+
+    :param grid: the tet grid.
+    :param extractor: object with ``extract(grid, sdf, positions) -> list[Mesh]``.
+    :param renderer: object with ``render(meshes, cameras, size, layers) -> RenderOutput``.
+    :param config: the fit settings.
+    :param device: where the optimisation runs.
+    """
+
+    def __init__(self, grid, extractor, renderer, config: FitConfig, device: torch.device):
+        self.grid = grid
+        self.extractor = extractor
+        self.renderer = renderer
+        self.config = config
+        self.device = torch.device(device)
+        self.verts = grid.tensors(self.device).verts
+
+    # rendering -------------------------------------------------------------------------
+
+    def _view_bank(self, targets: Sequence[Target], generator: torch.Generator):
+        from mdcore.render.cameras import random_cameras
+
+        c = self.config
+        cameras = random_cameras(
+            len(targets) * c.view_bank,
+            radius=c.camera_radius,
+            fov_deg=c.camera_fov_deg,
+            generator=generator,
+            device=self.device,
+        ).reshape(len(targets), c.view_bank)
+        with torch.no_grad():
+            bank = self.renderer.render([t.mesh for t in targets], cameras, c.image_size, layers=2)
+        return cameras, bank
+
+    def _losses(self, meshes, targets, cameras, bank, pick, generator) -> dict[str, torch.Tensor]:
+        """Per-shape losses summed over the batch (so each shape sees its own gradient)."""
+        c = self.config
+        batch = torch.arange(len(targets), device=self.device)[:, None]
+        views = cameras[batch, pick]
+        out = self.renderer.render(meshes, views, c.image_size, layers=2)
+        mask_t = bank.mask[batch, pick]
+        depth_t = bank.depth[batch, pick]
+        hit_both = (mask_t > 0.5) & (out.tri_id >= 0)
+        scale = self.grid.spacing
+        depth_err = (out.depth - depth_t).abs() / scale * hit_both
+        depth = (depth_err.flatten(1).sum(1) / hit_both.flatten(1).sum(1).clamp_min(1)).sum()
+        mask = (out.mask[:, :, 0] - mask_t[:, :, 0]).square().flatten(1).mean(1).sum()
+        has_surface = torch.tensor([m.num_faces > 0 for m in meshes], device=self.device)
+        ours = sample_surfaces(meshes, c.chamfer_points, generator)
+        pool = torch.stack([t.points for t in targets])  # [B, P, 3]
+        pick_points = torch.randint(
+            pool.shape[1], (len(targets), c.chamfer_points), device=self.device, generator=generator
+        )
+        theirs = torch.gather(pool, 1, pick_points[..., None].expand(-1, -1, 3))
+        cham = (chamfer(ours, theirs) * has_surface).sum() / scale**2
+        return {"depth": depth, "mask": mask, "chamfer": cham}
+
+    # optimisation ----------------------------------------------------------------------
+
+    def _extract(self, sdf: torch.Tensor, deform: torch.Tensor) -> list[Mesh]:
+        positions = self.grid.positions(deform, self.config.deform_scale)
+        return self.extractor.extract(self.grid, sdf, positions)
+
+    def _run_pass(
+        self,
+        sdf: torch.Tensor,
+        deform: torch.Tensor,
+        targets: Sequence[Target],
+        iters: int,
+        optimise_sdf: bool,
+        generator: torch.Generator,
+        bank,
+        on_step: Callable[[], None] | None,
+    ) -> dict[str, float]:
+        c = self.config
+        groups = [{"params": [deform], "lr": c.lr_deform}]
+        if optimise_sdf:
+            groups.append({"params": [sdf], "lr": c.lr_sdf})
+        optimiser = torch.optim.Adam(groups)
+        cameras, rendered = bank
+        terms: dict[str, torch.Tensor] = {}
+        for step in range(iters):
+            pick = torch.randint(
+                c.view_bank, (len(targets), c.views), device=self.device, generator=generator
+            )
+            meshes = self._extract(sdf, deform)
+            if all(m.num_faces == 0 for m in meshes):
+                break
+            terms = self._losses(meshes, targets, cameras, rendered, pick, generator)
+            loss = (
+                c.w_depth * terms["depth"]
+                + c.w_mask * terms["mask"]
+                + c.w_chamfer * terms["chamfer"]
+            )
+            if optimise_sdf:
+                w0, w1 = c.sdf_reg
+                weight = w0 + (w1 - w0) * step / max(1, iters - 1)
+                terms["sdf_reg"] = sdf_edge_regulariser(self.grid, sdf)
+                loss = loss + weight * terms["sdf_reg"]
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            with torch.no_grad():
+                deform.clamp_(-1.0, 1.0)  # clipped, not tanh-ed: offsets use the whole range
+            if on_step is not None:
+                on_step()
+        # read back once: a host sync per step would stall a GPU between steps
+        return {k: float(v.detach()) / len(targets) for k, v in terms.items()}
+
+    def fit(
+        self, targets: Sequence[Target], on_step: Callable[[], None] | None = None
+    ) -> list[FitResult]:
+        """Fit each target; ``on_step`` is called after every optimisation step."""
+        c = self.config
+        generator = torch.Generator(device=self.device).manual_seed(c.seed)
+        sdf = initial_sdf(self.grid, targets, c).requires_grad_(True)
+        deform = torch.zeros(len(targets), self.grid.num_verts, 3, device=self.device)
+        deform.requires_grad_(True)
+        bank = self._view_bank(targets, generator)
+        losses = self._run_pass(sdf, deform, targets, c.iters_sdf, True, generator, bank, on_step)
+        with torch.no_grad():
+            signs = torch.where(sdf > 0, 1.0, -1.0)
+        losses = self._run_pass(
+            signs, deform, targets, c.iters_offsets, False, generator, bank, on_step
+        )
+        with torch.no_grad():
+            deform = torch.where(surface_vertices(self.grid, signs)[..., None], deform, 0.0)
+            return [
+                self._result(signs[b], deform[b], target, losses)
+                for b, target in enumerate(targets)
+            ]
+
+    def _result(self, sdf, deform, target: Target, losses) -> FitResult:
+        fitted = self.chamfer_to(target, sdf, deform)
+        unfitted = self.chamfer_to(target, sdf, torch.zeros_like(deform))
+        return FitResult(sdf.cpu(), deform.cpu(), fitted, unfitted, losses)
+
+    def chamfer_to(self, target: Target, sdf: torch.Tensor, deform: torch.Tensor) -> float:
+        """Chamfer (squared distances, normalised units) from the extracted grid to the source."""
+        (mesh,) = self._extract(sdf[None], deform[None])
+        if mesh.num_faces == 0:
+            return math.inf
+        generator = torch.Generator(device=self.device).manual_seed(self.config.seed + 1)
+        n = self.config.eval_points
+        ours = sample_surface(mesh.verts, mesh.faces, n, generator)
+        return float(chamfer(ours, target.points[:n]))
+
+
+def make_fitter(
+    grid: TetGrid,
+    config: FitConfig,
+    device: torch.device,
+    renderer: str = "auto",
+    extractor: str = "auto",
+) -> Fitter:
+    """A :class:`Fitter` with the named extractor and renderer (``auto``: what the registry
+    picks for ``device``)."""
+    from mdcore import registry
+
+    extractor = registry.pick("extractor", extractor, device)
+    renderer = registry.pick("renderer", renderer, device)
+    return Fitter(
+        grid,
+        registry.get("extractor", extractor)(),
+        registry.get("renderer", renderer)(device=device),
+        config,
+        device,
+    )

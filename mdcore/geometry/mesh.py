@@ -1,0 +1,67 @@
+"""The triangle mesh every stage hands on: torch tensors, outward winding (the module itself
+imports no torch, so that ``import mdcore`` stays torch-free)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    import torch
+
+
+@dataclass(eq=False)
+class Mesh:
+    """One triangle mesh.
+
+    :ivar verts: [N, 3] float vertex positions.
+    :ivar faces: [F, 3] int64 vertex indices, counter-clockwise seen from outside.
+    :ivar tet_index: [F] int64 source tet of each face (extracted meshes), else ``None``.
+    """
+
+    verts: torch.Tensor
+    faces: torch.Tensor
+    tet_index: torch.Tensor | None = None
+
+    @property
+    def num_verts(self) -> int:
+        return int(self.verts.shape[0])
+
+    @property
+    def num_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+    @property
+    def is_empty(self) -> bool:
+        return self.num_faces == 0
+
+    def detach(self) -> Mesh:
+        tet = None if self.tet_index is None else self.tet_index.detach()
+        return Mesh(self.verts.detach(), self.faces.detach(), tet)
+
+    def to(self, device: torch.device | str) -> Mesh:
+        tet = None if self.tet_index is None else self.tet_index.to(device)
+        return Mesh(self.verts.to(device), self.faces.to(device), tet)
+
+    def to_trimesh(self):
+        """A ``trimesh.Trimesh`` copy (float64 on the CPU), without merging or repair."""
+        import trimesh
+
+        return trimesh.Trimesh(
+            vertices=self.verts.detach().cpu().double().numpy(),
+            faces=self.faces.detach().cpu().numpy(),
+            process=False,
+        )
+
+    @classmethod
+    def from_trimesh(cls, mesh, dtype: torch.dtype | None = None) -> Mesh:
+        """A mesh of torch tensors (``dtype`` default float32) from a ``trimesh.Trimesh``."""
+        import torch
+
+        dtype = dtype if dtype is not None else torch.float32
+        return cls(
+            torch.as_tensor(np.asarray(mesh.vertices), dtype=dtype),
+            torch.as_tensor(np.asarray(mesh.faces), dtype=torch.int64),
+        )

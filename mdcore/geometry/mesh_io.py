@@ -1,0 +1,214 @@
+"""Reading, normalising and writing triangle meshes (through trimesh).
+
+Every reader problem becomes a :class:`~mdcore.errors.MeshError` whose one-line message is
+``"<file>: <problem>"``; trimesh's own exceptions never reach the caller.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from mdcore.atomic import atomic_write_bytes
+from mdcore.errors import MdError, MeshError
+from mdcore.geometry.mesh import Mesh
+
+#: suffix -> trimesh file type, for reading
+READ_FORMATS: dict[str, str] = {
+    ".obj": "obj",
+    ".off": "off",
+    ".ply": "ply",
+    ".stl": "stl",
+    ".glb": "glb",
+    ".gltf": "gltf",
+}
+#: suffix -> trimesh file type, for writing
+WRITE_FORMATS: dict[str, str] = {".obj": "obj", ".ply": "ply", ".glb": "glb"}
+
+#: longest side of a normalised mesh: it sits in [-0.45, 0.45]^3, inside the [-0.5, 0.5]^3 grid
+EXTENT = 0.9
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or "no details"
+    return f"{type(exc).__name__}: {text[:200]}"
+
+
+def _scene_to_arrays(scene: trimesh.Scene) -> tuple[np.ndarray, np.ndarray]:
+    """Every triangle geometry of ``scene`` in the world frame, concatenated."""
+    verts: list[np.ndarray] = []
+    faces: list[np.ndarray] = []
+    offset = 0
+    for node in scene.graph.nodes_geometry:
+        transform, name = scene.graph[node]
+        geometry = scene.geometry.get(name)
+        if not isinstance(geometry, trimesh.Trimesh) or len(geometry.faces) == 0:
+            continue
+        v = trimesh.transform_points(np.asarray(geometry.vertices, dtype=np.float64), transform)
+        f = np.asarray(geometry.faces, dtype=np.int64)
+        if np.linalg.det(transform[:3, :3]) < 0:  # a mirroring transform turns faces inside out
+            f = f[:, ::-1]
+        verts.append(v)
+        faces.append(f + offset)
+        offset += len(v)
+    if not verts:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+    return np.concatenate(verts), np.concatenate(faces)
+
+
+def _describe_non_mesh(loaded: object) -> str:
+    if isinstance(loaded, trimesh.PointCloud) or (
+        isinstance(loaded, trimesh.Scene)
+        and any(isinstance(g, trimesh.PointCloud) for g in loaded.geometry.values())
+    ):
+        return "not a triangle mesh: it holds a point cloud (vertices but no faces)"
+    if isinstance(loaded, trimesh.Scene) and not loaded.geometry:
+        return "not a mesh: no vertices or faces found (is it really a mesh file?)"
+    if isinstance(loaded, trimesh.Scene):
+        return "not a triangle mesh: no geometry in it has faces"
+    return f"not a triangle mesh: it holds a {type(loaded).__name__}"
+
+
+def load_trimesh(path: str | os.PathLike) -> trimesh.Trimesh:
+    """Read one mesh file into a single validated ``trimesh.Trimesh``.
+
+    Reads .obj .off .ply .stl .glb .gltf. A scene (glTF nodes, a multi-material OBJ) becomes
+    one mesh with each node's transform applied; materials and textures are dropped and
+    vertices at the same position are merged.
+
+    :raises MeshError: missing, empty, unparseable or non-mesh file, non-finite vertices,
+        no faces, out-of-range face indices or an unsupported suffix.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise MeshError(f"{path}: file not found")
+    if not path.is_file():
+        raise MeshError(f"{path}: not a file (a directory?)")
+    suffix = path.suffix.lower()
+    if suffix not in READ_FORMATS:
+        raise MeshError(
+            f"{path}: unsupported mesh format {suffix or '(no suffix)'!r}; "
+            f"md reads {' '.join(READ_FORMATS)}"
+        )
+    if path.stat().st_size == 0:
+        raise MeshError(f"{path}: empty file (0 bytes)")
+
+    file_type = READ_FORMATS[suffix]
+    options = {"skip_materials": True} if file_type == "obj" else {}
+    try:
+        loaded = trimesh.load(str(path), file_type=file_type, process=False, **options)
+    except Exception as exc:  # trimesh raises anything from IndexError to ModuleNotFoundError
+        raise MeshError(
+            f"{path}: corrupt or unparseable {suffix} file ({_one_line(exc)})"
+        ) from None
+
+    if isinstance(loaded, trimesh.Trimesh):
+        verts = np.asarray(loaded.vertices, dtype=np.float64)
+        faces = np.asarray(loaded.faces, dtype=np.int64).reshape(-1, 3)
+    elif isinstance(loaded, trimesh.Scene):
+        verts, faces = _scene_to_arrays(loaded)
+    else:
+        raise MeshError(f"{path}: {_describe_non_mesh(loaded)}")
+    if len(faces) == 0:
+        if len(verts) == 0 and not isinstance(loaded, trimesh.Trimesh):
+            raise MeshError(f"{path}: {_describe_non_mesh(loaded)}")
+        raise MeshError(f"{path}: mesh has zero faces ({len(verts)} vertices, no triangles)")
+    _check_arrays(path, verts, faces)
+    # merge by position only: UV seams and material splits otherwise cut the surface open
+    return trimesh.Trimesh(vertices=verts, faces=faces, process=True)
+
+
+def _check_arrays(path: Path, verts: np.ndarray, faces: np.ndarray) -> None:
+    bad = ~np.isfinite(verts).all(axis=1)
+    if bad.any():
+        raise MeshError(
+            f"{path}: {int(bad.sum())} of {len(verts)} vertices are NaN or infinite "
+            f"(first at index {int(np.argmax(bad))})"
+        )
+    if faces.min() < 0 or faces.max() >= len(verts):
+        raise MeshError(
+            f"{path}: corrupt faces: vertex index {int(faces.max())} out of range "
+            f"for {len(verts)} vertices"
+        )
+    used = verts[np.unique(faces)]
+    if np.ptp(used, axis=0).max() <= 0:
+        raise MeshError(f"{path}: degenerate mesh: all vertices coincide")
+
+
+def normalize(
+    mesh: trimesh.Trimesh, *, extent: float = EXTENT
+) -> tuple[trimesh.Trimesh, np.ndarray, float]:
+    """Centre the bounding box at the origin and scale its longest side to ``extent``.
+
+    :returns: ``(normalised copy, center [3], scale)`` with
+        ``normalised = (original - center) * scale``; undo with ``v / scale + center``.
+    :raises MeshError: the mesh has no extent (empty, or all vertices coincide).
+    """
+    verts = np.asarray(mesh.vertices, dtype=np.float64)
+    if len(verts) == 0:
+        raise MeshError("cannot normalise an empty mesh")
+    lo, hi = verts.min(axis=0), verts.max(axis=0)
+    longest = float((hi - lo).max())
+    if not longest > 0:
+        raise MeshError("cannot normalise a mesh whose vertices all coincide")
+    center = (lo + hi) / 2.0
+    scale = extent / longest
+    out = mesh.copy()
+    out.vertices = (verts - center) * scale
+    return out, center, scale
+
+
+def load_mesh(path: str | os.PathLike, *, normalize: bool = True) -> Mesh:
+    """Read a mesh file as a float32 :class:`Mesh`, normalised into [-0.45, 0.45]^3 by default.
+
+    :raises MeshError: see :func:`load_trimesh`.
+    """
+    loaded = load_trimesh(path)
+    if normalize:
+        loaded, _, _ = _normalize(loaded)
+    return Mesh.from_trimesh(loaded)
+
+
+_normalize = normalize  # load_mesh's keyword shadows the function inside its body
+
+
+def save_mesh(mesh: Mesh | trimesh.Trimesh, path: str | os.PathLike) -> Path:
+    """Write ``mesh`` as .obj, .ply (binary) or .glb, chosen by suffix.
+
+    The file appears whole or not at all (temp file + ``os.replace``); missing parent
+    folders are created.
+
+    :returns: the path written.
+    :raises MdError: an unsupported suffix.
+    """
+    path = Path(path)
+    file_type = WRITE_FORMATS.get(path.suffix.lower())
+    if file_type is None:
+        raise MdError(
+            f"{path}: cannot write {path.suffix or '(no suffix)'!r} files; "
+            f"use one of {' '.join(WRITE_FORMATS)}"
+        )
+    tm = mesh.to_trimesh() if isinstance(mesh, Mesh) else mesh
+    return atomic_write_bytes(path, _encode(tm, file_type))
+
+
+def _encode(mesh: trimesh.Trimesh, file_type: str) -> bytes:
+    if file_type == "obj":
+        return _obj_bytes(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    data = mesh.export(file_type=file_type)
+    return data if isinstance(data, bytes) else data.encode()
+
+
+def _obj_bytes(verts: np.ndarray, faces: np.ndarray) -> bytes:
+    """Plain ``v``/``f`` OBJ text; faster than trimesh's writer and byte-stable."""
+    lines = [f"# meshdiffusion: {len(verts)} vertices, {len(faces)} faces\n"]
+    if len(verts):
+        lines.append("\n".join(f"v {x:.8g} {y:.8g} {z:.8g}" for x, y, z in verts.tolist()))
+        lines.append("\n")
+    if len(faces):
+        lines.append("\n".join(f"f {a} {b} {c}" for a, b, c in (faces + 1).tolist()))
+        lines.append("\n")
+    return "".join(lines).encode()

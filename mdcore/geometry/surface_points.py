@@ -1,0 +1,137 @@
+"""Points on triangle meshes: area-weighted sampling, nearest neighbours, chamfer distance."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch.nn.utils.rnn import pad_sequence
+
+from mdcore.geometry.mesh import Mesh
+
+
+def sample_surface(
+    verts: torch.Tensor, faces: torch.Tensor, n: int, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """``n`` points uniformly by area on a mesh, differentiable w.r.t. ``verts``.
+
+    :param verts: [N, 3] vertex positions.
+    :param faces: [F, 3] int64.
+    :returns: [n, 3] points (zero rows for a mesh without faces).
+    """
+    if faces.shape[0] == 0:
+        return verts.new_zeros(n, 3)
+    corners = verts[faces]  # [F, 3, 3]
+    with torch.no_grad():
+        areas = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        weights = areas.norm(dim=1).clamp_min(1e-20)
+        chosen = torch.multinomial(weights, n, replacement=True, generator=generator)
+        u, v = torch.rand(2, n, 1, device=verts.device, dtype=verts.dtype, generator=generator)
+        flip = (u + v) > 1  # fold the unit square onto the triangle
+        u, v = torch.where(flip, 1 - u, u), torch.where(flip, 1 - v, v)
+    tri = corners[chosen]
+    return tri[:, 0] + u * (tri[:, 1] - tri[:, 0]) + v * (tri[:, 2] - tri[:, 0])
+
+
+def sample_surfaces(
+    meshes: Sequence[Mesh], n: int, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """``n`` points by area on each of B meshes at once, differentiable w.r.t. the vertices.
+
+    :returns: [B, n, 3]; rows of meshes without faces are zeros.
+    """
+    corners = pad_sequence([m.verts[m.faces] for m in meshes], batch_first=True)  # [B, F, 3, 3]
+    if corners.shape[1] == 0:
+        return corners.new_zeros(len(meshes), n, 3)
+    with torch.no_grad():
+        areas = torch.linalg.cross(
+            corners[:, :, 1] - corners[:, :, 0], corners[:, :, 2] - corners[:, :, 0]
+        ).norm(dim=-1)
+        empty = areas.sum(dim=1) == 0
+        areas[empty] = 1.0  # any valid row; these samples are zeroed below
+        chosen = torch.multinomial(areas, n, replacement=True, generator=generator)  # [B, n]
+        u, v = torch.rand(
+            2, len(meshes), n, 1, device=corners.device, dtype=corners.dtype, generator=generator
+        )
+        flip = (u + v) > 1
+        u, v = torch.where(flip, 1 - u, u), torch.where(flip, 1 - v, v)
+    tri = torch.gather(corners, 1, chosen[..., None, None].expand(-1, -1, 3, 3))
+    points = tri[:, :, 0] + u * (tri[:, :, 1] - tri[:, :, 0]) + v * (tri[:, :, 2] - tri[:, :, 0])
+    return points.masked_fill(empty[:, None, None], 0.0)
+
+
+def nearest(query: torch.Tensor, points: torch.Tensor, block: int = 2**28) -> torch.Tensor:
+    """Index of the nearest of ``points`` for each ``query`` point; no gradient.
+
+    :param query: [N, 3] or [B, N, 3].
+    :param points: [M, 3] or [B, M, 3].
+    :param block: most distances held at once on an accelerator (bounds memory).
+    :returns: [N] or [B, N] int64 indices into ``points``.
+
+    A KD-tree on the CPU, blocked brute force elsewhere (where it is faster).
+    """
+    if query.dim() == 2:
+        return nearest(query[None], points[None], block)[0]
+    if query.device.type == "cpu":
+        from scipy.spatial import cKDTree
+
+        rows = [
+            cKDTree(p.detach().double().numpy()).query(q.detach().double().numpy(), workers=-1)[1]
+            for q, p in zip(query, points, strict=True)
+        ]
+        return torch.as_tensor(np.stack(rows), dtype=torch.int64)
+    per_row = max(1, block // (points.shape[0] * max(1, points.shape[1])))
+    with torch.no_grad():
+        found = [
+            torch.cdist(query[:, s : s + per_row], points).argmin(dim=2)
+            for s in range(0, query.shape[1], per_row)
+        ]
+    return torch.cat(found, dim=1)
+
+
+def one_sided(query: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Squared distance from each query point to its nearest point, differentiable.
+
+    :param query: [N, 3] or [B, N, 3]; ``points`` likewise. :returns: [N] or [B, N].
+    """
+    index = nearest(query, points)
+    found = torch.gather(points, -2, index[..., None].expand(*index.shape, 3))
+    return (query - found).square().sum(dim=-1)
+
+
+def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Symmetric chamfer distance: mean squared nearest-neighbour distance, both ways.
+
+    :param a: [N, 3] or [B, N, 3] points.
+    :param b: [M, 3] or [B, M, 3] points.
+    :returns: scalar or [B], differentiable w.r.t. both.
+    """
+    return one_sided(a, b).mean(dim=-1) + one_sided(b, a).mean(dim=-1)
+
+
+def winding_numbers(
+    points: torch.Tensor, verts: torch.Tensor, faces: torch.Tensor, chunk: int = 2**19
+) -> torch.Tensor:
+    """Generalised winding number of a triangle soup at each point (Jacobson et al. 2013).
+
+    About 1 inside a closed outward-wound surface, 0 outside, and it degrades gracefully on
+    meshes with small holes or overlapping parts (overlaps count twice, still > 0.5).
+
+    :param points: [P, 3].
+    :param verts: [N, 3].
+    :param faces: [F, 3] int64.
+    :param chunk: point-triangle pairs evaluated at once (about 200 bytes of temporaries each).
+    :returns: [P] winding numbers.
+    """
+    corners = verts[faces].to(points.dtype)  # [F, 3, 3]
+    per_block = max(1, chunk // max(1, faces.shape[0]))
+    total = [points.new_zeros(0)]
+    for start in range(0, points.shape[0], per_block):
+        d = corners[None] - points[start : start + per_block, None, None]  # [p, F, 3, 3]
+        a, b, c = d[:, :, 0], d[:, :, 1], d[:, :, 2]
+        la, lb, lc = a.norm(dim=-1), b.norm(dim=-1), c.norm(dim=-1)
+        det = (a * torch.linalg.cross(b, c, dim=-1)).sum(-1)
+        dots = (a * b).sum(-1) * lc + (b * c).sum(-1) * la + (c * a).sum(-1) * lb
+        total.append(torch.atan2(det, la * lb * lc + dots).sum(dim=1))
+    return torch.cat(total) / (2 * torch.pi)

@@ -1,0 +1,1 @@
+"""Grid records (one fitted or sampled shape per .safetensors file) and the dataset manifest."""

@@ -1,0 +1,1 @@
+"""Training denoisers on datasets of grid records."""

@@ -1,0 +1,1 @@
+"""Built-in shape plugins."""

@@ -1,0 +1,120 @@
+"""``md shapes``: files, params.jsonl, stable splits and prefixes, clean errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from md_cli.main import build_cli
+from md_plugins.shapes.mug import mug
+from md_plugins.shapes.table import table
+from mdcore.geometry.mesh_io import load_trimesh
+from mdcore.geometry.procedural import instance_rng, split_for
+
+
+@pytest.fixture(scope="module")
+def md():
+    app = build_cli()
+    runner = CliRunner()
+
+    def invoke(*args: str):
+        return runner.invoke(app, list(args), catch_exceptions=False)
+
+    return invoke
+
+
+def _records(folder: Path) -> list[dict]:
+    return [json.loads(line) for line in (folder / "params.jsonl").read_text().splitlines()]
+
+
+def test_writes_n_meshes_and_their_params(md, tmp_path: Path) -> None:
+    out = tmp_path / "tables"
+    args = ["--family", "table", "--n", "200", "--seed", "3", "--test-fraction", "0.25"]
+    result = md("shapes", *args, "--out", str(out))
+    assert result.exit_code == 0, result.output
+    files = sorted(p.name for p in out.iterdir())
+    assert files == sorted([f"table_{i:04d}.obj" for i in range(200)] + ["params.jsonl"])
+
+    records = _records(out)
+    assert [r["index"] for r in records] == list(range(200))
+    for r in records:
+        assert r["file"] == f"table_{r['index']:04d}.obj"
+        assert (r["family"], r["seed"]) == ("table", 3)
+        assert r["split"] == split_for(3, r["index"], 0.25)
+    tests = sum(r["split"] == "test" for r in records)
+    assert 30 <= tests <= 70  # 50 expected; binomial sd ~6
+    assert f"({200 - tests} train, {tests} test)" in result.output
+
+    # each line's params are those of the instance's own generator
+    for index in (0, 117):
+        mesh, params = table(instance_rng(3, "table", index))
+        assert records[index]["params"] == params
+        loaded = load_trimesh(out / records[index]["file"])
+        assert len(loaded.faces) == len(mesh.faces)
+        assert abs(loaded.bounds).max() == pytest.approx(0.45, abs=1e-6)
+
+
+def test_a_longer_run_keeps_the_shorter_runs_meshes(md, tmp_path: Path) -> None:
+    short, long, other = tmp_path / "short", tmp_path / "long", tmp_path / "other"
+    assert md("shapes", "--family", "chair", "--n", "4", "--out", str(short)).exit_code == 0
+    assert md("shapes", "--family", "chair", "--n", "7", "--out", str(long)).exit_code == 0
+    assert (
+        md("shapes", "--family", "chair", "--n", "1", "--seed", "1", "--out", str(other)).exit_code
+        == 0
+    )
+    for i in range(4):
+        name = f"chair_{i:04d}.obj"
+        assert (short / name).read_bytes() == (long / name).read_bytes()
+    assert _records(short) == _records(long)[:4]
+    assert (other / "chair_0000.obj").read_bytes() != (short / "chair_0000.obj").read_bytes()
+
+
+def test_splits_are_a_fixed_rule_of_seed_and_index() -> None:
+    assert [split_for(0, i, 0.0) for i in range(50)] == ["train"] * 50
+    assert [split_for(0, i, 1.0) for i in range(50)] == ["test"] * 50
+    seed0 = [split_for(0, i, 0.5) for i in range(64)]
+    assert seed0 == [split_for(0, i, 0.5) for i in range(64)]
+    assert seed0 != [split_for(1, i, 0.5) for i in range(64)]
+
+
+def test_instances_differ_by_family_seed_and_index() -> None:
+    first = instance_rng(0, "chair", 0).random()
+    assert first == instance_rng(0, "chair", 0).random()
+    assert first != instance_rng(0, "table", 0).random()
+    assert first != instance_rng(1, "chair", 0).random()
+    assert first != instance_rng(0, "chair", 1).random()
+
+
+@pytest.mark.parametrize("fmt", ["ply", "glb"])
+def test_other_formats(md, tmp_path: Path, fmt: str) -> None:
+    result = md("shapes", "--family", "mug", "--n", "2", "--format", fmt, "--out", str(tmp_path))
+    assert result.exit_code == 0, result.output
+    mesh, _ = mug(instance_rng(0, "mug", 1))
+    loaded = load_trimesh(tmp_path / f"mug_0001.{fmt}")
+    assert len(loaded.faces) == len(mesh.faces)
+    assert [r["file"] for r in _records(tmp_path)] == [f"mug_0000.{fmt}", f"mug_0001.{fmt}"]
+
+
+def test_unknown_family_is_one_error_line(md, tmp_path: Path) -> None:
+    result = md("shapes", "--family", "sofa", "--out", str(tmp_path / "x"))
+    assert result.exit_code == 1
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1
+    assert lines[0].startswith("Error: unknown shape family 'sofa'; known families: ")
+    assert all(name in lines[0] for name in ("chair", "table", "lamp", "mug"))
+    assert not (tmp_path / "x").exists()
+
+
+def test_bad_options_are_usage_errors(md, tmp_path: Path) -> None:
+    result = md("shapes", "--family", "mug", "--test-fraction", "1.5", "--out", str(tmp_path))
+    assert result.exit_code == 2 and "test-fraction" in result.output
+    assert md("shapes", "--family", "mug", "--n", "0", "--out", str(tmp_path)).exit_code == 2
+
+
+def test_help_has_an_example(md) -> None:
+    result = md("shapes", "--help")
+    assert result.exit_code == 0
+    assert "Example:" in result.output and "md shapes --family chair" in result.output

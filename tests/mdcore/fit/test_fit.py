@@ -1,0 +1,162 @@
+"""Fitting on small grids: the passes, the records, resume, failures, sharding."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+import trimesh
+
+from mdcore import get
+from mdcore.fit.config import fit_config
+from mdcore.fit.dataset import Shard, find_sources, fit_dataset
+from mdcore.fit.fitter import Fitter, make_target, sdf_edge_regulariser, surface_vertices
+from mdcore.geometry.mesh import Mesh
+from mdcore.geometry.mesh_io import save_mesh
+from mdcore.geometry.surface_points import chamfer, sample_surface
+from mdcore.records.record import load_record, record_to_mesh
+
+CONFIG = fit_config("fast", iters_sdf=12, iters_offsets=24, image_size=64, eval_points=4000)
+
+
+def fitter(resolution=16, config=CONFIG) -> Fitter:
+    return Fitter(
+        get("grid", "bcc")(resolution=resolution),
+        get("extractor", "marching-tets")(),
+        get("renderer", "torch")(device="cpu"),
+        config,
+        torch.device("cpu"),
+    )
+
+
+def blob() -> Mesh:
+    """A box and a sphere, overlapping: not grid-aligned, so offsets have work to do."""
+    box = trimesh.creation.box([0.5, 0.3, 0.4])
+    ball = trimesh.creation.icosphere(2, radius=0.22)
+    ball.apply_translation([0.2, 0.1, 0.05])
+    return Mesh.from_trimesh(trimesh.util.concatenate([box, ball]))
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    f = fitter()
+    target = make_target(blob(), CONFIG, torch.device("cpu"))
+    return f, target, f.fit([target])[0]
+
+
+def test_fit_beats_the_unfitted_grid(fitted):
+    _, _, result = fitted
+    assert result.chamfer < 0.5 * result.chamfer_unfitted
+
+
+def test_second_pass_holds_sdf_at_plus_minus_one(fitted):
+    f, _, result = fitted
+    assert set(result.sdf.unique().tolist()) == {-1.0, 1.0}
+    assert result.deform.abs().max() <= 1.0
+    # offsets survive only on vertices of tets that make surface
+    idle = ~surface_vertices(f.grid, result.sdf[None])[0]
+    assert idle.any() and result.deform[idle].abs().max() == 0
+    assert result.deform[~idle].abs().max() > 0.1
+
+
+def test_reported_chamfer_is_the_extracted_surface_against_the_source(fitted):
+    f, target, result = fitted
+    (mesh,) = f._extract(result.sdf[None], result.deform[None])
+    points = sample_surface(mesh.verts, mesh.faces, 4000, torch.Generator().manual_seed(5))
+    assert float(chamfer(points, target.points[:4000])) == pytest.approx(result.chamfer, rel=0.3)
+
+
+def test_sdf_regulariser_is_zero_without_crossings_and_charges_crossings():
+    grid = get("grid", "bcc")(resolution=8)
+    assert sdf_edge_regulariser(grid, torch.ones(1, grid.num_verts)).item() == 0.0
+    sdf = grid.tensors().verts[:, 0][None].clone().requires_grad_(True)  # a plane x = 0
+    loss = sdf_edge_regulariser(grid, sdf)
+    loss.backward()
+    # descent moves each end of a crossing edge towards the other's sign
+    g, s = sdf.grad[0], sdf.detach()[0]
+    assert torch.all(g[s > 0] >= 0) and torch.all(g[s < 0] <= 0)
+    assert g[s > 0].max() > 0 and g[s < 0].min() < 0
+    far = s.abs() > 3 * grid.spacing
+    assert torch.all(g[far] == 0)
+
+
+def write_meshes(folder, count):
+    for i in range(count):
+        mesh = trimesh.creation.box([0.3 + 0.05 * i, 0.4, 0.35])
+        save_mesh(mesh, folder / f"box{i}.obj")
+
+
+def test_dataset_resume_failures_and_records(tmp_path):
+    shapes, out = tmp_path / "shapes", tmp_path / "grids"
+    write_meshes(shapes, 2)
+    (shapes / "broken.obj").write_text("this is not a mesh\n")
+    f = fitter(8, fit_config("fast", iters_sdf=3, iters_offsets=3, image_size=32))
+    summary = fit_dataset(find_sources([shapes]), out, f, batch=2)
+    assert summary.done == 2 and [s for s, _ in summary.failed] == [str(shapes / "broken.obj")]
+    lines = [json.loads(line) for line in (out / "manifest.jsonl").read_text().splitlines()]
+    assert {line["status"] for line in lines} == {"ok", "failed"}
+    ok = [line for line in lines if line["status"] == "ok"]
+    assert all(line["chamfer"] < line["chamfer_unfitted"] for line in ok)
+    record = load_record(out / ok[0]["record"])
+    assert (
+        record.metadata["source"] == ok[0]["source"] and len(record.metadata["source_sha256"]) == 64
+    )
+    assert record_to_mesh(record).num_faces > 0
+
+    again = fit_dataset(find_sources([shapes]), out, f, batch=2)
+    assert (again.done, again.skipped, len(again.failed)) == (0, 2, 1)
+
+
+def test_sharding_covers_every_shape_exactly_once():
+    items = list(range(23))
+    shards = [Shard.parse(f"{i}/4").select(items) for i in range(4)]
+    assert sorted(sum(shards, [])) == items
+    with pytest.raises(Exception, match="expected i/n"):
+        Shard.parse("4/4")
+
+
+def test_sources_named_after_their_relative_paths(tmp_path):
+    nested = tmp_path / "03001627" / "abc" / "models"
+    nested.mkdir(parents=True)
+    save_mesh(trimesh.creation.box([0.2] * 3), nested / "model_normalized.obj")
+    (source,) = find_sources([tmp_path])
+    assert source.record == "03001627--abc--models--model_normalized.safetensors"
+
+
+def open_box() -> Mesh:
+    """A box with its top removed: a hole the winding number leaks through."""
+    box = trimesh.creation.box([0.6, 0.6, 0.6])
+    keep = box.face_normals[:, 1] < 0.5
+    return Mesh.from_trimesh(trimesh.Trimesh(box.vertices, box.faces[keep], process=False))
+
+
+@pytest.mark.parametrize("shape", ["chair", "mug", "blob", "open box"])
+def test_banded_inside_test_equals_the_full_winding_number(shape, monkeypatch):
+    from mdcore.fit import fitter as fit_module
+    from mdcore.geometry.procedural import make_instance
+    from mdcore.geometry.surface_points import nearest, winding_numbers
+
+    grid = get("grid", "bcc")(resolution=24)
+    if shape in ("chair", "mug"):
+        mesh = Mesh.from_trimesh(make_instance(shape, 0, 1)[0])
+    else:
+        mesh = blob() if shape == "blob" else open_box()
+    target = make_target(mesh, CONFIG, torch.device("cpu"))
+    distance = (
+        grid.tensors().verts - target.points[nearest(grid.tensors().verts, target.points)]
+    ).norm(dim=1)
+    evaluated = []
+    exact = fit_module._winding_inside
+
+    def counting(points, mesh):
+        evaluated.append(points.shape[0])
+        return exact(points, mesh)
+
+    monkeypatch.setattr(fit_module, "_winding_inside", counting)
+    banded = fit_module.inside_vertices(grid, target.mesh, distance)
+    full = winding_numbers(grid.tensors().verts, target.mesh.verts, target.mesh.faces) > 0.5
+    assert torch.equal(banded, full)
+    assert 0 < full.sum() < grid.num_verts
+    if shape != "open box":
+        assert sum(evaluated) < 0.6 * grid.num_verts  # the far field was decided by samples

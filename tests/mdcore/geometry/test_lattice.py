@@ -1,0 +1,67 @@
+"""Lattice embedding: exact round trips, zeros off the sites, gradients, dtypes, errors."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from md_plugins.grids.bcc import build
+from mdcore.errors import MdError
+from mdcore.geometry.lattice import from_lattice, site_mask, to_lattice
+
+
+@pytest.fixture(scope="module")
+def grid():
+    return build(8)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16, torch.int64])
+def test_round_trip_is_exact(grid, dtype):
+    x = (torch.randn(3, grid.num_verts, 4) * 100).to(dtype)
+    lattice = to_lattice(grid, x)
+    assert lattice.shape == (3, 4, 8, 8, 8) and lattice.dtype == dtype
+    assert torch.equal(from_lattice(grid, lattice), x)
+
+
+def test_values_sit_at_their_sites_and_zeros_elsewhere(grid):
+    x = torch.randn(2, grid.num_verts, 3)
+    lattice = to_lattice(grid, x)
+    i, j, k = grid.tensors().lattice_index.T
+    assert torch.equal(lattice[:, :, i, j, k], x.transpose(1, 2))
+    mask = site_mask(grid)
+    assert mask.shape == (8, 8, 8) and mask.dtype == torch.bool
+    assert int(mask.sum()) == grid.num_verts
+    assert (lattice[:, :, ~mask] == 0).all()
+    # all-even or all-odd cells only, less the two unused corners
+    parity = torch.stack(torch.meshgrid(*[torch.arange(8)] * 3, indexing="ij")) % 2
+    assert not mask[~((parity == 0).all(0) | (parity == 1).all(0))].any()
+    assert not mask[0, 0, 0] and not mask[7, 7, 7]
+
+
+def test_lattice_to_vertices_to_lattice_keeps_the_sites(grid):
+    lattice = torch.randn(1, 2, 8, 8, 8)
+    again = to_lattice(grid, from_lattice(grid, lattice))
+    assert torch.equal(again, lattice * site_mask(grid))
+
+
+def test_differentiable_both_ways(grid):
+    x = torch.randn(1, grid.num_verts, 2, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: to_lattice(grid, t), (x,))
+    lat = torch.randn(1, 2, 8, 8, 8, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: from_lattice(grid, t), (lat,))
+    (from_lattice(grid, lat) ** 2).sum().backward()
+    torch.testing.assert_close(lat.grad, 2 * lat.detach() * site_mask(grid))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda(grid):
+    x = torch.randn(2, grid.num_verts, 4, device="cuda")
+    assert torch.equal(from_lattice(grid, to_lattice(grid, x)), x)
+    assert site_mask(grid, "cuda").device.type == "cuda"
+
+
+def test_bad_shapes_are_md_errors(grid):
+    with pytest.raises(MdError, match=r"\[B, 126, C\]"):
+        to_lattice(grid, torch.zeros(1, 125, 4))
+    with pytest.raises(MdError, match=r"\[B, C, 8, 8, 8\]"):
+        from_lattice(grid, torch.zeros(1, 4, 8, 8))

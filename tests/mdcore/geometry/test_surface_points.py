@@ -1,0 +1,88 @@
+"""Surface sampling, nearest neighbours, chamfer and winding numbers against exact values."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import trimesh
+
+from mdcore.geometry.surface_points import chamfer, nearest, sample_surface, winding_numbers
+
+
+def sphere(radius=0.3, subdivisions=3):
+    m = trimesh.creation.icosphere(subdivisions, radius=radius)
+    return torch.tensor(m.vertices, dtype=torch.float64), torch.tensor(m.faces)
+
+
+def test_samples_lie_on_the_surface_spread_by_area():
+    verts, faces = sphere()
+    points = sample_surface(verts, faces, 20000, torch.Generator().manual_seed(0))
+    assert points.norm(dim=1).min() > 0.3 * math.cos(0.1) and points.norm(dim=1).max() <= 0.3001
+    # uniform by area: each octant holds an eighth of the points
+    octant = (points > 0).long() @ torch.tensor([1, 2, 4])
+    assert torch.bincount(octant, minlength=8).float().div(20000).sub(1 / 8).abs().max() < 0.01
+
+
+def test_samples_carry_gradients_to_the_vertices():
+    verts, faces = sphere(subdivisions=1)
+    verts.requires_grad_(True)
+    sample_surface(verts, faces, 500, torch.Generator().manual_seed(1)).sum().backward()
+    # each point is a convex combination of three vertices: the weights sum to one per point
+    assert verts.grad[:, 0].sum().item() == pytest.approx(500.0)
+
+
+def test_nearest_matches_brute_force():
+    a, b = torch.rand(300, 3), torch.rand(500, 3)
+    assert torch.equal(nearest(a, b), torch.cdist(a, b).argmin(dim=1))
+
+
+def test_chamfer_of_a_shifted_copy():
+    axis = torch.arange(10, dtype=torch.float64) / 10
+    points = torch.cartesian_prod(axis, axis, axis)  # lattice of step 0.1
+    assert chamfer(points, points).item() == 0.0
+    shifted = points + torch.tensor([0.01, 0.0, 0.0], dtype=torch.float64)
+    # each point's nearest neighbour is its twin, 0.01 away: 1e-4 squared, each way
+    assert chamfer(points, shifted).item() == pytest.approx(2e-4, rel=1e-9)
+
+
+def test_winding_numbers_inside_outside_and_overlaps():
+    verts, faces = sphere()
+    points = torch.tensor([[0.0, 0.0, 0.0], [0.1, -0.1, 0.2], [0.4, 0.0, 0.0], [0.0, 0.5, 0.5]])
+    w = winding_numbers(points, verts, faces)
+    assert w.tolist() == pytest.approx([1.0, 1.0, 0.0, 0.0], abs=1e-6)
+    box_a = trimesh.creation.box([0.4, 0.4, 0.4])
+    box_b = trimesh.creation.box([0.4, 0.4, 0.4])
+    box_b.apply_translation([0.2, 0, 0])
+    both = trimesh.util.concatenate([box_a, box_b])
+    w = winding_numbers(
+        torch.tensor([[0.1, 0.0, 0.0], [-0.15, 0.0, 0.0], [0.6, 0.0, 0.0]], dtype=torch.float64),
+        torch.tensor(both.vertices),
+        torch.tensor(both.faces),
+    )
+    assert w.tolist() == pytest.approx([2.0, 1.0, 0.0], abs=1e-6)
+
+
+def test_batched_sampling_keeps_each_mesh_apart():
+    from mdcore.geometry.mesh import Mesh
+    from mdcore.geometry.surface_points import sample_surfaces
+
+    small, large = sphere(0.1, 2), sphere(0.4, 1)
+    empty = Mesh(torch.zeros(0, 3, dtype=torch.float64), torch.zeros(0, 3, dtype=torch.int64))
+    meshes = [Mesh(*small), empty, Mesh(*large)]
+    points = sample_surfaces(meshes, 3000, torch.Generator().manual_seed(2))
+    assert points.shape == (3, 3000, 3)
+    radius = points.norm(dim=-1)
+    assert radius[0].max() <= 0.1001 and radius[0].min() > 0.09
+    assert torch.all(points[1] == 0)
+    assert radius[2].max() <= 0.4001 and radius[2].min() > 0.3
+    # batched chamfer equals the per-row one
+    other = torch.rand(3, 500, 3, dtype=torch.float64)
+    rows = torch.stack([chamfer(points[i], other[i]) for i in range(3)])
+    assert torch.allclose(chamfer(points, other), rows)
+
+
+def test_winding_numbers_of_no_points_is_empty():
+    verts = torch.eye(3)
+    assert winding_numbers(torch.zeros(0, 3), verts, torch.tensor([[0, 1, 2]])).shape == (0,)
