@@ -15,4 +15,7 @@ BUILTIN_MODULES: tuple[str, ...] = (
     "md_plugins.shapes.mug",
     "md_plugins.renderers.torch_raster",
     "md_plugins.renderers.warp_raster",
+    "md_plugins.samplers.ddpm",
+    "md_plugins.samplers.ddim",
+    "md_plugins.samplers.euler_maruyama",
 )

@@ -1,0 +1,1 @@
+"""Reverse-process samplers, one algorithm a module, all over the shared ``NoiseSchedule``."""

@@ -1,0 +1,154 @@
+"""The generation loop: replacement conditioning, padding, and numpy/torch parity."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from md_plugins.samplers.ddim import DDIMSampler
+from md_plugins.samplers.ddpm import DDPMSampler
+from mdcore.diffusion.loop import generate, initial_noise, slerp
+from mdcore.diffusion.schedule import NoiseSchedule
+from mdcore.errors import MdError
+
+T = 100
+SCHEDULE = NoiseSchedule(num_timesteps=T)
+ABAR = np.cumprod(1 - np.linspace(1e-4, 0.02, T))
+B, V, C = 2, 7, 4
+
+
+class RecordingRng:
+    """A numpy Generator stand-in that keeps every standard-normal draw."""
+
+    def __init__(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.draws: list[np.ndarray] = []
+
+    def standard_normal(self, size):
+        draw = self.rng.standard_normal(size)
+        self.draws.append(draw)
+        return draw
+
+
+class RecordingModel:
+    """eps = a fixed function of (x, t); keeps each input x and the draws made before it."""
+
+    def __init__(self, rng: RecordingRng | None = None) -> None:
+        self.rng = rng
+        self.inputs: list[tuple] = []  # (x, number of draws made before this call)
+        self.labels: list = []
+
+    def __call__(self, x, t):
+        self.labels.append(t)
+        copy = x.clone() if isinstance(x, torch.Tensor) else x.copy()
+        self.inputs.append((copy, 0 if self.rng is None else len(self.rng.draws)))
+        return 0.3 * x + 0.001 * float(t[0])
+
+
+def samplers(n: int):
+    ddim, ddpm = DDIMSampler(SCHEDULE, eta=0.0), DDPMSampler(SCHEDULE)
+    ddim.set_timesteps(n)
+    ddpm.set_timesteps(n)
+    return {"ddim": ddim, "ddpm": ddpm}
+
+
+@pytest.mark.parametrize("name", ["ddim", "ddpm"])
+def test_known_entries_sit_at_the_noise_level_of_each_step(name):
+    sampler = samplers(10)[name]
+    data = np.random.default_rng(1)
+    x_T, known = data.standard_normal((B, V, C)), data.uniform(-1, 1, (B, V, C))
+    known_mask = data.random((1, V, C)) < 0.5
+    where_known = np.broadcast_to(known_mask, (B, V, C))
+    rng = RecordingRng(2)
+    model = RecordingModel(rng)
+
+    x_0 = generate(model, sampler, x_T, known=known, known_mask=known_mask, generator=rng)
+
+    labels = sampler.timesteps.tolist()
+    assert len(model.inputs) == len(labels)
+    for i, (t, (x, drawn)) in enumerate(zip(labels, model.inputs, strict=True)):
+        # the first input noises known with x_T itself; later ones with the step's last draw
+        z = x_T if i == 0 else rng.draws[drawn - 1]
+        level = np.sqrt(ABAR[t]) * known + np.sqrt(1 - ABAR[t]) * z
+        np.testing.assert_allclose(x[where_known], level[where_known], rtol=1e-12, atol=1e-12)
+        assert not np.allclose(x[~where_known], level[~where_known])
+    np.testing.assert_array_equal(x_0[where_known], known[where_known])
+    assert not np.allclose(x_0[~where_known], known[~where_known])
+
+
+def test_vertex_mask_keeps_padding_at_zero():
+    sampler = samplers(10)["ddpm"]
+    vertex_mask = np.array([1, 0, 1, 1, 0, 1, 1], bool)
+    model = RecordingModel()
+    x_T = np.random.default_rng(3).standard_normal((B, V, C))
+
+    x_0 = generate(model, sampler, x_T, vertex_mask=vertex_mask, generator=np.random.default_rng(4))
+
+    for x in [*(x for x, _ in model.inputs), x_0]:
+        assert np.all(x[:, ~vertex_mask] == 0)
+        assert np.all(x[:, vertex_mask] != 0)
+
+
+def test_numpy_and_torch_loops_agree():
+    sampler = samplers(20)["ddim"]
+    vertex_mask = np.array([1, 1, 0, 1, 1, 1, 0], bool)
+    x_T = np.random.default_rng(5).standard_normal((B, V, C))
+    numpy_model, torch_model = RecordingModel(), RecordingModel()
+
+    expected = generate(numpy_model, sampler, x_T, vertex_mask=vertex_mask)
+    got = generate(
+        torch_model, sampler, torch.from_numpy(x_T), vertex_mask=torch.from_numpy(vertex_mask)
+    )
+
+    assert isinstance(got, torch.Tensor) and got.dtype == torch.float64
+    np.testing.assert_allclose(got.numpy(), expected, rtol=1e-12, atol=1e-14)
+    for t, numpy_t, torch_t in zip(
+        sampler.timesteps, numpy_model.labels, torch_model.labels, strict=True
+    ):
+        assert numpy_t.dtype == np.int64 and numpy_t.tolist() == [t] * B
+        assert torch_t.dtype == torch.long and torch_t.tolist() == [t] * B
+
+
+def test_progress_is_called_once_a_step():
+    calls = []
+    generate(
+        RecordingModel(), samplers(12)["ddim"], np.ones((B, V, C)), progress=lambda: calls.append(1)
+    )
+    assert len(calls) == 12
+
+
+@pytest.mark.parametrize(
+    ("options", "hint"),
+    [
+        ({"known": np.zeros((B, V, C))}, "pass both or neither"),
+        ({"known_mask": np.ones((1, V, 1), bool)}, "pass both or neither"),
+        ({"vertex_mask": np.ones(V + 1, bool)}, "V = 7"),
+    ],
+)
+def test_bad_conditioning_says_what_to_fix(options, hint):
+    with pytest.raises(MdError, match=hint):
+        generate(RecordingModel(), samplers(5)["ddim"], np.ones((B, V, C)), **options)
+
+
+def test_initial_noise_follows_like_and_generator():
+    default = initial_noise((B, V, C), generator=np.random.default_rng(0))
+    assert default.dtype == np.float32 and default.shape == (B, V, C)
+    np.testing.assert_array_equal(
+        default, np.random.default_rng(0).standard_normal((B, V, C)).astype(np.float32)
+    )
+    like = torch.zeros((), dtype=torch.float64)
+    drawn = initial_noise((B, V, C), like=like, generator=torch.Generator().manual_seed(0))
+    assert isinstance(drawn, torch.Tensor) and drawn.dtype == torch.float64
+
+
+def test_slerp_follows_the_arc_between_its_ends():
+    a = np.array([1.0, 0.0, 0.0])
+    b = np.array([0.0, 2.0, 0.0])
+    np.testing.assert_allclose(slerp(a, b, 0.0), a, atol=1e-15)
+    np.testing.assert_allclose(slerp(a, b, 1.0), b, atol=1e-15)
+    # a quarter circle between perpendicular ends: at w = 1/2, sin(pi/4) / sin(pi/2) of each
+    np.testing.assert_allclose(slerp(a, b, 0.5), np.sqrt(0.5) * (a + b), atol=1e-15)
+    half = slerp(torch.from_numpy(a), torch.from_numpy(b), 0.5)
+    np.testing.assert_allclose(half.numpy(), np.sqrt(0.5) * (a + b), atol=1e-15)
+    np.testing.assert_allclose(slerp(a, 3 * a, 0.5), 2 * a)
