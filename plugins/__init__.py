@@ -18,4 +18,6 @@ BUILTIN_MODULES: tuple[str, ...] = (
     "md_plugins.samplers.ddpm",
     "md_plugins.samplers.ddim",
     "md_plugins.samplers.euler_maruyama",
+    "md_plugins.denoisers.unet3d",
+    "md_plugins.denoisers.gnn",
 )

@@ -1,0 +1,319 @@
+"""The built-in denoisers: shapes, grid wiring, timestep use, configs, size, ONNX parity."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import torch
+from scipy.sparse.csgraph import shortest_path
+from torch import nn
+
+from md_plugins.denoisers import gnn, unet3d
+from md_plugins.denoisers.gnn import GNN, GNNConfig
+from md_plugins.denoisers.unet3d import UNet3D, UNet3DConfig
+from md_plugins.grids.bcc import bcc_grid
+from mdcore.diffusion.denoiser import Denoiser, DenoiserFactory
+from mdcore.errors import MdError
+from mdcore.geometry.lattice import site_mask
+
+DENOISERS = [UNet3D, GNN]
+CONFIGS = [UNet3DConfig, GNNConfig]
+
+
+def tiny(cls, grid, **overrides) -> nn.Module:
+    """The ``tiny`` preset in eval mode, its output layer re-drawn so outputs are not zero."""
+    torch.manual_seed(0)
+    model = cls(grid, cls.config_class.preset("tiny", **overrides)).eval()
+    randomise_output(model)
+    return model
+
+
+def randomise_output(model: nn.Module) -> None:
+    last = model.out[-1]
+    nn.init.normal_(last.weight, std=0.1)
+    nn.init.normal_(last.bias, std=0.1)
+
+
+def vertex_change(model: nn.Module, grid, v: int) -> np.ndarray:
+    """[V] how much each vertex's output moves when the input at vertex ``v`` moves (float64,
+    so that outputs which cannot see ``v`` stay bit-identical)."""
+    model = model.double()
+    x = torch.randn(1, grid.num_verts, 4, generator=torch.Generator().manual_seed(1)).double()
+    moved = x.clone()
+    moved[0, v] += 1.0
+    t = torch.tensor([17])
+    with torch.no_grad():
+        change = model(moved, t) - model(x, t)
+    return change.abs().sum(-1)[0].numpy()
+
+
+def hops_from(grid, v: int) -> np.ndarray:
+    """[V] edge hops from vertex ``v`` to every vertex."""
+    a, b = grid.edges.T
+    ones = np.ones(len(a))
+    adjacency = sp.coo_matrix((ones, (a, b)), shape=(grid.num_verts,) * 2)
+    return shortest_path(adjacency, directed=False, unweighted=True, indices=v)
+
+
+def central_vertex(grid) -> int:
+    return int(np.abs(grid.lattice_index - grid.resolution // 2).sum(1).argmin())
+
+
+# shapes and inputs -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("cls", DENOISERS)
+@pytest.mark.parametrize("r", [8, 16])
+def test_maps_grid_values_to_grid_values(cls, r):
+    grid = bcc_grid(r)
+    torch.manual_seed(0)
+    fresh = cls(grid, cls.config_class.preset("tiny")).eval()
+    x = torch.randn(2, grid.num_verts, 4)
+    t = torch.tensor([0, 999])
+    with torch.no_grad():
+        assert torch.count_nonzero(fresh(x, t)) == 0  # zero-initialised output layer
+        randomise_output(fresh)
+        eps = fresh(x, t)
+    assert eps.shape == (2, grid.num_verts, 4) and eps.dtype == torch.float32
+    assert torch.isfinite(eps).all()
+    assert eps.std() > 1e-3
+
+
+def test_unet_pads_a_lattice_that_does_not_halve_evenly():
+    grid = bcc_grid(10)  # three levels need a multiple of 4
+    model = tiny(UNet3D, grid, channel_mult=(1, 2, 2))
+    assert model.pad == 2
+    with torch.no_grad():
+        eps = model(torch.randn(3, grid.num_verts, 4), torch.tensor([1, 2, 3]))
+    assert eps.shape == (3, grid.num_verts, 4) and torch.isfinite(eps).all()
+
+
+UNET_LAYOUTS = [(8, {}), (10, {"channel_mult": (1, 2, 2)})]
+
+
+@pytest.mark.parametrize(("r", "overrides"), UNET_LAYOUTS)
+def test_unet_sees_values_at_sites_zeros_elsewhere_and_the_mask(r, overrides):
+    grid = bcc_grid(r)
+    model = tiny(UNet3D, grid, **overrides)
+    seen = []
+    model.conv_in.register_forward_pre_hook(lambda _, args: seen.append(args[0]))
+    x = torch.randn(2, grid.num_verts, 4)
+    with torch.no_grad():
+        model(x, torch.tensor([5, 6]))
+    (lattice,) = seen
+    p = r + model.pad
+    assert lattice.shape == (2, 5, p, p, p)
+    mask = torch.zeros(p, p, p, dtype=torch.bool)
+    mask[:r, :r, :r] = site_mask(grid)
+    i, j, k = torch.as_tensor(grid.lattice_index).T
+    assert torch.equal(lattice[:, :4, i, j, k], x.transpose(1, 2))
+    assert torch.count_nonzero(lattice[:, :4, ~mask]) == 0  # holes and padding carry nothing
+    assert torch.equal(lattice[:, 4], mask.expand(2, -1, -1, -1).float())
+
+
+class LatticeCoordinates(nn.Module):
+    """Stands in for the output head: channels 0..2 of cell (i, j, k) hold i, j and k."""
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        axes = [torch.arange(n, dtype=h.dtype) for n in h.shape[2:]]
+        ijk = torch.stack(torch.meshgrid(*axes, indexing="ij"))
+        volume = torch.cat([ijk, torch.zeros_like(ijk[:1])])
+        return volume.expand(h.shape[0], -1, -1, -1, -1)
+
+
+@pytest.mark.parametrize(("r", "overrides"), UNET_LAYOUTS)
+def test_unet_reads_each_vertex_output_at_its_own_site(r, overrides):
+    grid = bcc_grid(r)
+    model = tiny(UNet3D, grid, **overrides)
+    model.out = LatticeCoordinates()
+    with torch.no_grad():
+        eps = model(torch.randn(2, grid.num_verts, 4), torch.tensor([5, 6]))
+    expected = torch.as_tensor(grid.lattice_index, dtype=torch.float32)
+    assert torch.equal(eps[:, :, :3], expected.expand(2, -1, -1))
+
+
+@pytest.mark.parametrize("cls", DENOISERS)
+def test_rejects_values_of_another_grid_or_badly_shaped_timesteps(cls):
+    grid = bcc_grid(8)
+    model = tiny(cls, grid)
+    with pytest.raises(MdError, match=f"grid bcc-8 has {grid.num_verts} vertices"):
+        model(torch.randn(1, bcc_grid(16).num_verts, 4), torch.tensor([1]))
+    with pytest.raises(MdError, match=r"\[1, 126, 3\]"):
+        model(torch.randn(1, grid.num_verts, 3), torch.tensor([1]))
+    with pytest.raises(MdError, match="one timestep per sample"):
+        model(torch.randn(2, grid.num_verts, 4), torch.tensor([1]))
+
+
+# grid wiring -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("cls", DENOISERS)
+def test_a_change_at_a_vertex_reaches_its_edge_neighbours(cls):
+    grid = bcc_grid(16)
+    v = central_vertex(grid)
+    change = vertex_change(tiny(cls, grid), grid, v)
+    neighbours = hops_from(grid, v) == 1
+    assert neighbours.sum() == 14  # an interior BCC vertex: 8 diagonal + 6 axial edges
+    assert (change[neighbours] > 0).all()
+
+
+@pytest.mark.parametrize("v", [0, 500])
+def test_gnn_sees_exactly_as_many_hops_as_it_has_blocks(v):
+    grid = bcc_grid(16)
+    model = tiny(GNN, grid)
+    change = vertex_change(model, grid, v)
+    within = hops_from(grid, v) <= model.config.num_blocks
+    assert (change[within] > 0).all()
+    assert (change[~within] == 0).all()
+
+
+def test_unet_change_is_strongest_near_the_vertex():
+    # GroupNorm statistics and attention spread a little of any change everywhere; the
+    # convolutions must still carry most of it to the lattice neighbourhood
+    grid = bcc_grid(16)
+    v = central_vertex(grid)
+    change = vertex_change(tiny(UNet3D, grid), grid, v)
+    steps = np.abs(grid.lattice_index - grid.lattice_index[v]).max(1)
+    neighbours = hops_from(grid, v) == 1
+    assert change[neighbours].mean() > 3 * change[steps >= 4].mean()
+
+
+@pytest.mark.parametrize("cls", DENOISERS)
+def test_output_depends_on_the_timestep_and_samples_stay_apart(cls):
+    grid = bcc_grid(8)
+    model = tiny(cls, grid)
+    x = torch.randn(1, grid.num_verts, 4).expand(2, -1, -1)
+    with torch.no_grad():
+        apart = model(x, torch.tensor([3, 800]))
+        same = model(x, torch.tensor([3, 3]))
+        alone = model(x[:1], torch.tensor([3]))
+    assert (apart[0] - apart[1]).abs().max() > 1e-2 * apart.abs().max()
+    torch.testing.assert_close(same[0], same[1])
+    torch.testing.assert_close(apart[:1], alone)
+
+
+# factories and checkpoints -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("cls", DENOISERS)
+def test_factory_follows_the_contract(cls):
+    grid = bcc_grid(16)
+    assert isinstance(cls, DenoiserFactory)
+    with torch.device("meta"):
+        model = cls(grid, None)
+    assert isinstance(model, Denoiser)
+    assert {b.device.type for b in model.buffers()} == {"meta"}  # built where asked
+    assert model.config == cls.config_class.preset("small")
+    other = next(c for c in CONFIGS if c is not cls.config_class)
+    with pytest.raises(MdError, match=f"expected a {cls.config_class.__name__}"):
+        cls(grid, other())
+
+
+@pytest.mark.parametrize("cls", DENOISERS)
+def test_checkpoints_hold_weights_only(cls):
+    model = tiny(cls, bcc_grid(8))
+    assert set(model.state_dict()) == {name for name, _ in model.named_parameters()}
+    assert len(list(model.buffers())) > 0
+
+
+@pytest.mark.parametrize(("module", "name", "cls"), [(unet3d, "unet3d", UNet3D), (gnn, "gnn", GNN)])
+def test_hook_registers_the_class_as_factory(module, name, cls):
+    calls = []
+    module.md_register_denoisers(
+        register=lambda n, factory, *, description="": calls.append((n, factory, description))
+    )
+    assert [(n, f) for n, f, _ in calls] == [(name, cls)]
+    assert "tiny" in calls[0][2]
+
+
+def test_paper_unet_has_the_papers_size():
+    with torch.device("meta"):
+        model = UNet3D(bcc_grid(64), UNet3DConfig.preset("paper"))
+    count = sum(p.numel() for p in model.parameters())
+    assert abs(count - 365e6) < 0.1 * 365e6, count
+
+
+# configs -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("config_class", CONFIGS)
+def test_every_preset_round_trips_through_json(config_class):
+    assert {"small", "tiny"} <= set(config_class.PRESETS)
+    for name in config_class.PRESETS:
+        config = config_class.preset(name)
+        back = config_class.from_dict(json.loads(json.dumps(config.to_dict())))
+        assert back == config
+        assert all(type(getattr(back, f)) is type(getattr(config, f)) for f in config.to_dict())
+
+
+def test_tuples_come_back_from_json_lists():
+    config = UNet3DConfig.from_dict({"channel_mult": [1, 2], "attn_resolutions": [4]})
+    assert config.channel_mult == (1, 2) and config.attn_resolutions == (4,)
+    assert UNet3DConfig.preset("tiny", channel_mult=[1, 2, 2]).channel_mult == (1, 2, 2)
+    assert UNet3DConfig.preset("tiny").to_dict()["channel_mult"] == [1, 2]
+
+
+def test_presets_override_fields_and_defaults_are_small():
+    assert UNet3DConfig.preset("tiny", dropout=0.3).dropout == 0.3
+    assert UNet3DConfig.preset("paper").width == 128
+    assert GNNConfig() == GNNConfig.preset("small")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        GNNConfig().width = 3
+
+
+@pytest.mark.parametrize("config_class", CONFIGS)
+def test_unknown_keys_and_presets_are_errors_that_name_them(config_class):
+    with pytest.raises(MdError, match="bogus.*known fields: .*width"):
+        config_class.from_dict({"width": 8, "bogus": 1})
+    with pytest.raises(MdError, match="widht"):
+        config_class.preset("tiny", widht=8)
+    with pytest.raises(MdError, match="'huge'.*known presets: .*small, tiny"):
+        config_class.preset("huge")
+
+
+def test_unet_config_checks_group_norm_groups():
+    with pytest.raises(MdError, match="groups=3 must divide every level's channels"):
+        UNet3DConfig.preset("tiny", groups=3)
+
+
+def test_the_contract_module_needs_no_torch():
+    code = "import sys, mdcore.diffusion.denoiser; sys.exit('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+# ONNX --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("cls", DENOISERS)
+def test_onnx_export_matches_torch_at_any_batch(cls, tmp_path):
+    ort = pytest.importorskip("onnxruntime")
+    grid = bcc_grid(8)
+    model = tiny(cls, grid)
+    path = tmp_path / "model.onnx"
+    batch = torch.export.Dim("batch")
+    torch.onnx.export(
+        model,
+        (torch.randn(2, grid.num_verts, 4), torch.tensor([1, 2])),
+        str(path),
+        dynamo=True,
+        input_names=["x", "t"],
+        output_names=["eps"],
+        dynamic_shapes={"x": {0: batch}, "t": {0: batch}},
+        opset_version=18,
+        verbose=False,
+    )
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    for b in (1, 3):
+        x = torch.randn(b, grid.num_verts, 4)
+        t = torch.randint(0, 1000, (b,))
+        with torch.no_grad():
+            expected = model(x, t).numpy()
+        (got,) = session.run(None, {"x": x.numpy(), "t": t.numpy()})
+        assert got.shape == expected.shape
+        assert np.abs(got - expected).max() <= 1e-4 * np.abs(expected).max()
