@@ -155,13 +155,8 @@ class MarchingTetsWarp:
             ) from None
 
     def extract(self, grid: TetGrid, sdf: torch.Tensor, positions: torch.Tensor) -> list[Mesh]:
-        """Extract the zero level set of each batch entry.
-
-        :param sdf: [B, V] signed distance per vertex, > 0 outside.
-        :param positions: [B, V, 3] vertex positions.
-        :returns: B meshes; ``verts`` [N, 3], ``faces`` [F, 3] int64 wound outward,
-            ``tet_index`` [F] source tet of each face.
-        """
+        """The same meshes as :meth:`md_plugins.extractors.marching_tets.MarchingTets.extract`,
+        in the same order."""
         check_inputs(grid, sdf, positions)
         if sdf.shape[0] * max(grid.num_edges, 2 * grid.num_tets) >= 2**31:
             raise MdError(
