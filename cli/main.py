@@ -15,6 +15,7 @@ from mdcore.errors import MdError
 COMMAND_MODULES: tuple[str, ...] = (
     "md_cli.commands.shapes",
     "md_cli.commands.fit",
+    "md_cli.commands.train",
     "md_cli.commands.extract",
     "md_cli.commands.render",
     "md_cli.commands.bench",
@@ -24,13 +25,17 @@ COMMAND_MODULES: tuple[str, ...] = (
 
 
 class MdGroup(click.Group):
-    """Turns :class:`MdError` from any verb into one ``Error:`` line and exit code 1."""
+    """Turns :class:`MdError` from any verb into one ``Error:`` line and exit code 1, and
+    Ctrl-C into one line and exit code 130 (128 + SIGINT, what shells report)."""
 
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
         except MdError as exc:
             raise click.ClickException(str(exc)) from None
+        except KeyboardInterrupt:
+            click.echo("md: interrupted", err=True)
+            ctx.exit(130)
 
 
 @click.group(cls=MdGroup, context_settings={"help_option_names": ["-h", "--help"]})

@@ -45,6 +45,16 @@ def test_wheel_holds_only_the_four_packages(tmp_path):
     packages = {t for t in top if not t.endswith(".dist-info")}
     assert packages == {"mdcore", "md_plugins", "md_cli", "md_exporters"}
     assert "md_plugins/__init__.py" in names and "md_cli/main.py" in names
+    mapped = {
+        "mdcore": "mdcore",
+        "plugins": "md_plugins",
+        "cli": "md_cli",
+        "exporters": "md_exporters",
+    }
+    for folder, package in mapped.items():
+        for init in (REPO / folder).rglob("__init__.py"):
+            inside = init.relative_to(REPO / folder).as_posix()
+            assert f"{package}/{inside}" in names, f"the wheel lacks {package}/{inside}"
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry_points).decode()
     assert "md = md_cli.main:main" in text

@@ -11,6 +11,7 @@ BENCH_MODULES: tuple[str, ...] = (
     "md_cli.bench.extract",
     "md_cli.bench.render",
     "md_cli.bench.fit",
+    "md_cli.bench.train",
 )
 
 

@@ -52,12 +52,26 @@ def coefficient(table: np.ndarray, t: Any, like: Array) -> float | Array:
     shape = (-1,) + (1,) * (like.ndim - 1)
     if is_torch(like):
         torch = _torch()
-        # A copy cast on the host: tables are read-only, and some devices (MPS) lack float64.
-        values = torch.tensor(table, dtype=like.dtype).to(like.device)
+        values = _on_device(table, like.dtype, like.device)
         return values[torch.as_tensor(t, device=like.device)].reshape(shape)
     labels = np.asarray(t)
     _check_labels(labels, len(table))
     return table[labels].astype(like.dtype, copy=False).reshape(shape)
+
+
+#: (id(table), dtype, device) -> (table, its torch copy); the table is kept so its id stays
+#: its own. A copy per call would be a blocking host-to-device transfer on every step.
+_device_tables: dict[tuple, tuple[np.ndarray, Any]] = {}
+
+
+def _on_device(table: np.ndarray, dtype: Any, device: Any) -> Any:
+    key = (id(table), dtype, device)
+    found = _device_tables.get(key)
+    if found is None or found[0] is not table:
+        # cast on the host: tables are read-only, and some devices (MPS) lack float64
+        found = (table, _torch().tensor(table, dtype=dtype).to(device))
+        _device_tables[key] = found
+    return found[1]
 
 
 def standard_normal(shape: Sequence[int], like: Array, generator: Any = None) -> Array:

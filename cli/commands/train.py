@@ -1,0 +1,130 @@
+"""``md train``: a dataset of grid records in, a checkpointed training run out."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+from tqdm import tqdm
+
+from md_cli.options import component_option, device_option
+from mdcore.train import distributed
+from mdcore.train.data import GridDataset
+from mdcore.train.loop import PRECISIONS, TrainConfig, open_run
+
+DEFAULTS = TrainConfig()
+
+
+def _default(name: str) -> str:
+    return f"[default: {getattr(DEFAULTS, name)}; --resume: the run's own]"
+
+
+@click.command("train")
+@click.argument("data", type=click.Path(path_type=Path))
+@click.option("--out", "-o", required=True, type=click.Path(path_type=Path), help="Run folder.")
+@component_option("denoiser")
+@click.option(
+    "--preset", help="Denoiser preset (paper, small, tiny). [default: small; --resume: the run's]"
+)
+@click.option(
+    "--steps", type=click.IntRange(1), help=f"Steps of the whole run. {_default('steps')}"
+)
+@click.option("--batch", type=click.IntRange(1), help=f"Global batch. {_default('batch')}")
+@click.option(
+    "--lr",
+    type=click.FloatRange(min=0, min_open=True),
+    help=f"Adam learning rate. {_default('lr')}",
+)
+@click.option("--warmup", type=click.IntRange(0), help=f"Warm-up steps. {_default('warmup')}")
+@click.option(
+    "--precision",
+    type=click.Choice(PRECISIONS),
+    help=f"bf16: the network under autocast. {_default('precision')}",
+)
+@click.option(
+    "--compile/--no-compile",
+    default=None,
+    help=f"Run the network through torch.compile. {_default('compile')}",
+)
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its checkpoint.")
+@device_option
+@click.option(
+    "--seed", type=click.IntRange(0), help=f"Weights, data order, noise. {_default('seed')}"
+)
+@click.option(
+    "--checkpoint-every",
+    type=click.IntRange(1),
+    help=f"Steps between checkpoints. {_default('checkpoint_every')}",
+)
+@click.option(
+    "--log-every", type=click.IntRange(1), help=f"Steps per metrics row. {_default('log_every')}"
+)
+@click.option(
+    "--shift",
+    type=click.FloatRange(0),
+    help=f"Half-width of the random offset shift per sample. {_default('shift')}",
+)
+@click.option("--tensorboard", is_flag=True, help="Also write TensorBoard events to RUN.")
+def command(data, out, denoiser, preset, resume, device, tensorboard, **options) -> None:
+    """Train a denoiser on the fitted records in DATA (a folder written by md fit).
+
+    RUN (--out) receives config.json before the first step, then at every checkpoint
+    model.safetensors, ema.safetensors (the weights sampling uses), train_state.safetensors
+    and train_state.json; metrics.csv gets a row every --log-every steps and loss.png is
+    redrawn at each checkpoint. --resume continues exactly where the checkpoint left off;
+    options not given keep the run's values. Under torchrun, every process takes its share
+    of the global --batch.
+
+    \b
+    Example:
+      md fit chairs --out chair-grids --res 32
+      md train chair-grids --out chair-run --preset small --steps 50000 --batch 16
+      md train chair-grids --out chair-run --resume --steps 100000
+      torchrun --nproc_per_node=4 -m md_cli train chair-grids --out run --batch 64
+    """
+    options = {key: value for key, value in options.items() if value is not None}
+    info = distributed.from_env()
+    dataset = GridDataset.load(data)
+    with distributed.process_group(info, distributed.process_device(info, device)):
+        session = open_run(
+            dataset,
+            out,
+            denoiser=denoiser,
+            preset=preset,
+            options=options,
+            device=device,
+            resume=resume,
+            tensorboard=tensorboard,
+        )
+        config, steps = session.config, session.train_config.steps
+        if info.is_main:
+            verb = f"resuming at step {config.step}" if config.step else "training"
+            click.echo(
+                f"{verb} {config.describe()}: {len(dataset)} records, batch "
+                f"{session.train_config.batch} over {info.world} process(es), {steps} steps "
+                f"on {session.device} -> {out}"
+            )
+        if config.step >= steps:
+            if info.is_main:
+                click.echo(f"{out} is already at step {config.step}; pass a larger --steps")
+            return
+        with tqdm(
+            total=steps,
+            initial=config.step,
+            unit="step",
+            desc="train",
+            dynamic_ncols=True,
+            mininterval=0.5,
+            disable=not info.is_main,
+        ) as bar:
+            result = session.train(
+                on_step=lambda _done: bar.update(),
+                on_log=lambda row: bar.set_postfix(
+                    loss=f"{row.loss:.4f}", samples_s=f"{row.samples_per_s:.1f}"
+                ),
+            )
+    if info.is_main:
+        click.echo(
+            f"step {result.step}: loss {result.loss:.4g}, {result.seconds:.1f} s of training; "
+            f"checkpoint in {out}"
+        )

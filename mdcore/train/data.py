@@ -1,0 +1,155 @@
+"""A dataset folder of fitted grid records as one tensor, and the order training reads it in.
+
+The order is a pure function of the step: the samples form an endless stream of epochs, each a
+permutation drawn from ``(seed, epoch)``, and step s takes stream positions
+``[s * B, (s + 1) * B)``. A resumed run therefore needs nothing but the step to read exactly
+what an uninterrupted run reads, and every process of a data-parallel run computes the same
+global batch and keeps its own items ``rank::world``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mdcore.errors import MdError
+from mdcore.geometry.tetgrid import TetGrid
+from mdcore.records.manifest import MANIFEST, Manifest
+from mdcore.records.record import GridRecord, load_record
+
+#: channels of the learning tensor: sdf, dx, dy, dz
+CHANNELS = 4
+
+
+@dataclass(frozen=True, eq=False)
+class GridDataset:
+    """The fitted records of one dataset folder.
+
+    :ivar folder: the dataset folder.
+    :ivar x: [N, V, 4] float32 (sdf, dx, dy, dz) per record, records sorted by source.
+    :ivar names: [N] record file names, in the order of ``x``.
+    :ivar grid: grid family of every record (``"bcc"``).
+    :ivar resolution: grid resolution R of every record.
+    :ivar deform_scale: lattice steps an offset of 1 moves a vertex, shared by every record.
+    """
+
+    folder: Path
+    x: torch.Tensor
+    names: tuple[str, ...]
+    grid: str
+    resolution: int
+    deform_scale: float
+
+    @property
+    def grid_key(self) -> str:
+        return f"{self.grid}-{self.resolution}"
+
+    def __len__(self) -> int:
+        return int(self.x.shape[0])
+
+    @classmethod
+    def load(cls, folder: str | Path) -> GridDataset:
+        """Every record whose latest manifest entry is ``ok``, read strictly."""
+        folder = Path(folder)
+        records = _fitted_records(folder)
+        first_name, first = records[0]
+        for name, record in records[1:]:
+            if record.grid_key != first.grid_key:
+                raise MdError(
+                    f"records in {folder} mix grids: {first_name} is {first.grid_key} but "
+                    f"{name} is {record.grid_key}; train on one grid (refit or move the "
+                    f"others to their own folder)"
+                )
+            if record.deform_scale != first.deform_scale:
+                raise MdError(
+                    f"records in {folder} mix deform scales: {first_name} has "
+                    f"{first.deform_scale} but {name} has {record.deform_scale}; refit them "
+                    f"with one --preset"
+                )
+        x = torch.stack([torch.cat([r.sdf[:, None], r.deform], dim=1) for _, r in records])
+        return cls(
+            folder=folder,
+            x=x.float().contiguous(),
+            names=tuple(name for name, _ in records),
+            grid=first.grid,
+            resolution=first.resolution,
+            deform_scale=first.deform_scale,
+        )
+
+    def check_grid(self, grid: TetGrid, what: str = "the run") -> None:
+        """Raise unless the records were fitted on ``grid``."""
+        if self.grid_key != grid.key:
+            raise MdError(
+                f"records in {self.folder} are {self.grid_key} but {what} is {grid.key}; train "
+                f"a new run on this data (another --out) or use data fitted on {grid.key}"
+            )
+        if self.x.shape[1] != grid.num_verts:
+            raise MdError(
+                f"records of {self.grid_key} hold {self.x.shape[1]} vertices but the grid "
+                f"{grid.key} built here has {grid.num_verts}; refit the records with this md"
+            )
+
+
+def _fitted_records(folder: Path) -> list[tuple[str, GridRecord]]:
+    """(record file name, record) of every ok manifest entry, sorted by source."""
+    if not folder.is_dir():
+        raise MdError(f"{folder}: no such dataset folder; run md fit MESHES --out {folder} first")
+    latest = Manifest(folder).latest()
+    fitted = sorted(
+        (source, entry["record"])
+        for source, entry in latest.items()
+        if entry.get("status") == "ok" and entry.get("record")
+    )
+    if not fitted:
+        raise MdError(
+            f"{folder} has no fitted records ({MANIFEST} with status ok); run md fit first"
+        )
+    return [(name, load_record(folder / name)) for _, name in fitted]
+
+
+@lru_cache(maxsize=8)
+def epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
+    """[n] int64 permutation of the samples for one epoch, from ``(seed, epoch)``."""
+    order = np.random.default_rng([seed, epoch]).permutation(n)
+    order.setflags(write=False)  # cached and shared
+    return order
+
+
+@dataclass(frozen=True)
+class BatchOrder:
+    """Which samples each step reads.
+
+    :ivar size: N, samples in the dataset.
+    :ivar batch: B, the global batch (all processes together).
+    :ivar seed: seeds every epoch's permutation.
+    :ivar rank, world: this process keeps global batch items ``rank::world``.
+    """
+
+    size: int
+    batch: int
+    seed: int
+    rank: int = 0
+    world: int = 1
+
+    def global_indices(self, step: int) -> np.ndarray:
+        """[B] int64 sample indices of the global batch of step ``step`` (0-based)."""
+        stream = np.arange(step * self.batch, (step + 1) * self.batch)
+        epochs, positions = np.divmod(stream, self.size)
+        picked = [
+            epoch_order(self.size, self.seed, int(e))[p]
+            for e, p in zip(epochs, positions, strict=True)
+        ]
+        return np.array(picked, dtype=np.int64)
+
+    def indices(self, step: int) -> np.ndarray:
+        """[B / world] int64 the samples this process reads at step ``step``."""
+        return self.global_indices(step)[self.rank :: self.world]
+
+    def position(self, step: int) -> tuple[int, int]:
+        """(epoch, samples of that epoch already read) once ``step`` steps are done."""
+        epoch, position = divmod(step * self.batch, self.size)
+        return int(epoch), int(position)

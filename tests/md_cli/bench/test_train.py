@@ -1,0 +1,55 @@
+"""``md bench train``: the table on random grids, FLOPs counted, CPU peaks unknown."""
+
+from __future__ import annotations
+
+import re
+
+import torch
+from click.testing import CliRunner
+
+from md_cli.bench.train import known_peak
+from md_cli.main import build_cli
+from tests.mdcore.train.helpers import one_torch_thread
+
+
+def test_table_has_one_row_per_setting_with_flops_and_no_cpu_peak():
+    with one_torch_thread():
+        result = CliRunner().invoke(
+            build_cli(),
+            ["bench", "train", "--denoiser", "gnn", "--preset", "tiny", "--res", "8"]
+            + ["--batch", "1", "2", "--steps", "2", "--warmup", "1", "--device", "cpu"],
+        )
+    assert result.exit_code == 0, result.output
+    # columns are two or more spaces apart; "peak MiB" holds one
+    header, *rows = [re.split(r"\s{2,}", line) for line in result.stdout.strip().splitlines()]
+    assert header == [
+        *("grid", "denoiser", "batch", "precision", "compile", "device", "ms/step"),
+        *("samples/s", "peak MiB", "GFLOP/step", "TFLOP/s", "MFU", "peak TFLOP/s"),
+    ]
+    assert [row[:3] for row in rows] == [["bcc-8", "gnn/tiny", "1"], ["bcc-8", "gnn/tiny", "2"]]
+    one, two = (float(row[9]) for row in rows)
+    # per-sample FLOPs double; the edge-offset embedding is shared by the batch
+    assert one > 0 and 1.5 * one < two < 2 * one
+    for row in rows:
+        assert float(row[6]) > 0 and row[8] == "-"  # no CUDA memory on the CPU
+        assert row[11:] == ["-", "- (unknown)"]  # MFU and peak
+
+
+def test_peaks_come_from_the_device_name_and_precision(monkeypatch):
+    assert known_peak(torch.device("cpu"), "bf16") is None
+    cuda = torch.device("cuda", 0)
+    names = {
+        "NVIDIA H100 80GB HBM3": (989.0, "bf16"),
+        "NVIDIA H100 PCIe": (756.0, "bf16"),
+        "NVIDIA H200": (989.0, "bf16"),
+        "NVIDIA GeForce RTX 3060": None,
+    }
+    for name, expected in names.items():
+        monkeypatch.setattr(torch.cuda, "get_device_name", lambda _device, name=name: name)
+        assert known_peak(cuda, "bf16") == expected, name
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", True)
+    assert known_peak(cuda, "fp32") is None  # still the GeForce
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda _device: "NVIDIA H200")
+    assert known_peak(cuda, "fp32") == (494.0, "tf32")  # cuDNN runs fp32 convs as TF32
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
+    assert known_peak(cuda, "fp32") == (67.0, "fp32")

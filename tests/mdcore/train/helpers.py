@@ -1,0 +1,48 @@
+"""Small datasets of grid records for the training tests, written as md fit writes them."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import torch
+
+import mdcore
+from mdcore.records.manifest import Manifest
+from mdcore.records.record import GridRecord, save_record
+
+
+def write_dataset(
+    folder: Path, count: int = 4, resolution: int = 8, seed: int = 0, failed: int = 0
+) -> Path:
+    """``count`` records of spheres of different radii with random offsets, plus ``failed``
+    manifest entries that failed; returns ``folder``."""
+    grid = mdcore.get("grid", "bcc")(resolution=resolution)
+    verts = torch.from_numpy(grid.verts)
+    g = torch.Generator().manual_seed(seed)
+    manifest = Manifest(folder)
+    for i in range(count):
+        radius = 0.15 + 0.25 * i / max(1, count - 1)
+        sdf = torch.where(verts.norm(dim=1) > radius, 1.0, -1.0)
+        deform = (torch.rand(grid.num_verts, 3, generator=g) * 2 - 1) * 0.5
+        name = f"shape{i}.safetensors"
+        save_record(folder / name, GridRecord(sdf, deform, "bcc", resolution, 1.0))
+        manifest.append({"source": f"meshes/shape{i}.obj", "record": name, "status": "ok"})
+    for i in range(failed):
+        manifest.append(
+            {"source": f"meshes/bad{i}.obj", "record": f"bad{i}.safetensors", "status": "failed"}
+        )
+    return folder
+
+
+@contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Training tests run thousands of tiny ops; on a machine busy with other work, OpenMP
+    threads waiting on each other make them up to sixty times slower than one thread."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
