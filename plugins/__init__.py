@@ -21,3 +21,12 @@ BUILTIN_MODULES: tuple[str, ...] = (
     "md_plugins.denoisers.unet3d",
     "md_plugins.denoisers.gnn",
 )
+
+#: the built-in modules that import without torch, all the torch-free runtime
+#: (``md_exporters.runtime``) loads: the grid and the samplers
+TORCH_FREE_MODULES: tuple[str, ...] = (
+    "md_plugins.grids.bcc",
+    "md_plugins.samplers.ddpm",
+    "md_plugins.samplers.ddim",
+    "md_plugins.samplers.euler_maruyama",
+)

@@ -77,3 +77,27 @@ def run_md(*args: str, env: dict[str, str] | None = None, pythonpath: Path | Non
         env=full_env,
         timeout=300,
     )
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    """Four synthetic R=8 records (see tests/runs.py)."""
+    from tests.runs import synthetic_dataset
+
+    return synthetic_dataset(tmp_path_factory.mktemp("tiny-data"))
+
+
+@pytest.fixture(scope="session", params=["unet3d", "gnn"])
+def tiny_run(request, tiny_dataset, tmp_path_factory):
+    """A trained run of each denoiser's tiny preset on ``tiny_dataset`` (a few steps)."""
+    from tests.runs import train_tiny
+
+    run = tmp_path_factory.mktemp(f"tiny-run-{request.param}")
+    return train_tiny(tiny_dataset, run, denoiser=request.param)
+
+
+@pytest.fixture(scope="session")
+def tiny_unet_run(tiny_dataset, tmp_path_factory):
+    from tests.runs import train_tiny
+
+    return train_tiny(tiny_dataset, tmp_path_factory.mktemp("tiny-unet"), denoiser="unet3d")

@@ -12,6 +12,7 @@ BENCH_MODULES: tuple[str, ...] = (
     "md_cli.bench.render",
     "md_cli.bench.fit",
     "md_cli.bench.train",
+    "md_cli.bench.sample",
 )
 
 

@@ -2,6 +2,7 @@
 # The GPU measurements of docs/benchmarks.md in one run on a machine that has torch with CUDA
 # (no network needed): installs md (no dependencies) into /tmp, runs the CUDA tests and the
 # benchmarks, and ends with the tables. trimesh, if missing, is taken from wheels in .whl/.
+# Usage: bash docs/benchmarks/gpu_session.sh [sections...]  (default: all; see below)
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 python3 -c "import trimesh" 2>/dev/null || python3 -m pip install -q --no-index --no-deps \
@@ -10,14 +11,47 @@ python3 -m pip install -q --no-index --no-deps --no-build-isolation --no-compile
     --target /tmp/mdsite . || exit 1
 export PYTHONPATH=/tmp/mdsite:/tmp/site:${PYTHONPATH:-}
 md() { python3 -m md_cli.main "$@"; }
+sections=${*:-"tests peak train sample fit"}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-python3 -m pytest -q -p no:cacheprovider tests/md_plugins/test_marching_tets.py \
-    tests/md_plugins/test_raster.py -k "cuda or gpu" 2>&1 | tail -3
+has() { [[ " $sections " == *" $1 "* ]]; }
+if has tests; then
+  python3 -m pytest -q -p no:cacheprovider tests/md_plugins/extractors tests/md_plugins/renderers \
+      tests/mdcore/render -k "cuda or gpu" 2>&1 | tail -3
+fi
 {
-  echo "## extract"; md bench extract --res 32 64 128 --backend marching-tets --device cuda
-  md bench extract --res 64 128 --backend marching-tets --device cuda --batch 8
-  echo "## render"; md bench render --tris 10k 100k --size 256 512 --backend torch --device cuda
-  echo "## fit, single"; md bench fit --res 64 --n 4 --batch 1 --device cuda
-  echo "## fit, batched, 20 and 32 chairs"; md bench fit --res 64 --n 20 --batch 20 --device cuda
-  md bench fit --res 64 --n 32 --batch 32 --device cuda
+  if has peak; then
+    echo "## bf16 matrix rate (8192^3, median of 10)"
+    python3 - <<'PY'
+import torch
+a, b = (torch.randn(8192, 8192, device="cuda", dtype=torch.bfloat16) for _ in range(2))
+for _ in range(3):
+    a @ b
+start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+times = []
+for _ in range(10):
+    start.record(); a @ b; end.record(); torch.cuda.synchronize()
+    times.append(start.elapsed_time(end))
+times.sort()
+print(f"bf16 matmul: {2 * 8192**3 / (times[5] * 1e-3) / 1e12:.0f} TFLOP/s")
+PY
+  fi
+  if has train; then
+    echo "## train"
+    md bench train --denoiser unet3d --preset paper --res 64 --batch 4 --precision fp32 bf16 \
+        --steps 10 --warmup 3 --device cuda
+    md bench train --denoiser unet3d --preset paper --res 64 --batch 4 --precision bf16 \
+        --compile --steps 10 --warmup 8 --device cuda
+    md bench train --denoiser unet3d --preset small --res 32 64 --batch 16 --precision bf16 \
+        --steps 10 --device cuda
+  fi
+  if has sample; then
+    echo "## sample"
+    md bench sample --res 64 --preset paper --sampler ddim --steps 100 --batch 16 \
+        --precision bf16 --device cuda
+    md bench sample --res 64 --preset paper --sampler ddim --steps 100 --batch 16 \
+        --precision bf16 --compile --device cuda
+  fi
+  if has fit; then
+    echo "## fit, batched, 20 chairs"; md bench fit --res 64 --n 20 --batch 20 --device cuda
+  fi
 } 2>/dev/null | tee "${OUT:-/tmp}/tables.txt"

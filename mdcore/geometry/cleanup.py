@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 import trimesh
 
 from mdcore.geometry.mesh import Mesh
@@ -37,15 +36,15 @@ class CleanupConfig:
 DEFAULT_CLEANUP = CleanupConfig()
 
 
-def _arrays(mesh: Mesh) -> tuple[np.ndarray, np.ndarray]:
-    verts = mesh.verts.detach().cpu().double().numpy()
-    faces = mesh.faces.detach().cpu().numpy().astype(np.int64, copy=False)
-    return verts, faces
-
-
 def _like(mesh: Mesh, verts: np.ndarray, faces: np.ndarray, keep: np.ndarray | None) -> Mesh:
-    """A mesh with ``mesh``'s dtype and device; ``keep`` [F] selects the tet_index kept."""
+    """A mesh of ``mesh``'s kind (torch: same dtype and device; numpy: same dtype);
+    ``keep`` [F] selects the tet_index kept."""
     tet = mesh.tet_index
+    if not hasattr(mesh.verts, "detach"):
+        tet = tet[keep] if tet is not None and keep is not None else tet
+        return Mesh(verts.astype(mesh.verts.dtype), faces, tet)
+    import torch
+
     if tet is not None and keep is not None:
         tet = tet[torch.as_tensor(keep, device=tet.device)]
     return Mesh(
@@ -71,7 +70,7 @@ def remove_small_components(mesh: Mesh, *, min_fraction: float = 0.05, min_faces
     """
     if mesh.is_empty:
         return mesh
-    verts, faces = _arrays(mesh)
+    verts, faces = mesh.arrays()
     tm = trimesh.Trimesh(vertices=verts, faces=faces, process=False)
     labels = trimesh.graph.connected_component_labels(tm.face_adjacency, node_count=len(faces))
     sizes = np.bincount(labels)
@@ -91,7 +90,7 @@ def laplacian_smooth(mesh: Mesh, lam: float = 0.25, iterations: int = 5) -> Mesh
     """
     if mesh.is_empty or iterations <= 0 or lam == 0:
         return mesh
-    verts, faces = _arrays(mesh)
+    verts, faces = mesh.arrays()
     used, inverse = np.unique(faces, return_inverse=True)
     tm = trimesh.Trimesh(vertices=verts[used], faces=inverse.reshape(faces.shape), process=False)
     trimesh.smoothing.filter_laplacian(

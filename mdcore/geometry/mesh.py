@@ -16,6 +16,9 @@ if TYPE_CHECKING:
 class Mesh:
     """One triangle mesh.
 
+    The arrays are torch tensors, or numpy arrays in the torch-free runtime; clean-up and
+    mesh I/O take either.
+
     :ivar verts: [N, 3] float vertex positions.
     :ivar faces: [F, 3] int64 vertex indices, counter-clockwise seen from outside.
     :ivar tet_index: [F] int64 source tet of each face (extracted meshes), else ``None``.
@@ -45,15 +48,19 @@ class Mesh:
         tet = None if self.tet_index is None else self.tet_index.to(device)
         return Mesh(self.verts.to(device), self.faces.to(device), tet)
 
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(verts [N, 3] float64, faces [F, 3] int64)`` as numpy, from torch or numpy."""
+        return (
+            np.asarray(_host(self.verts), dtype=np.float64),
+            np.asarray(_host(self.faces), dtype=np.int64),
+        )
+
     def to_trimesh(self):
         """A ``trimesh.Trimesh`` copy (float64 on the CPU), without merging or repair."""
         import trimesh
 
-        return trimesh.Trimesh(
-            vertices=self.verts.detach().cpu().double().numpy(),
-            faces=self.faces.detach().cpu().numpy(),
-            process=False,
-        )
+        verts, faces = self.arrays()
+        return trimesh.Trimesh(vertices=verts, faces=faces, process=False)
 
     @classmethod
     def from_trimesh(cls, mesh, dtype: torch.dtype | None = None) -> Mesh:
@@ -65,3 +72,8 @@ class Mesh:
             torch.as_tensor(np.asarray(mesh.vertices), dtype=dtype),
             torch.as_tensor(np.asarray(mesh.faces), dtype=torch.int64),
         )
+
+
+def _host(array):
+    """A numpy view of a numpy array or of a torch tensor (detached, on the CPU)."""
+    return array.detach().cpu().numpy() if hasattr(array, "detach") else array

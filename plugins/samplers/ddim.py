@@ -32,6 +32,9 @@ class DDIMSampler(SamplerBase):
         data, as MeshDiffusion offers, see :func:`~mdcore.diffusion.sampler.quadratic_timesteps`).
     """
 
+    #: ``auto`` picks DDIM: deterministic and good in 50-100 steps
+    priority = 20
+
     def __init__(
         self,
         schedule: NoiseSchedule,

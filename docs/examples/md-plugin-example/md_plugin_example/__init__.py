@@ -1,10 +1,12 @@
-"""A vase shape family: a closed profile with real wall thickness, revolved about y (up)."""
+"""An example plugin with two components: a ``vase`` shape family (a closed profile with real
+wall thickness, revolved about y, up) and a ``ddim-trailing`` sampler."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from mdcore import hookimpl
+from mdcore.diffusion.sampler import SamplerBase
 
 
 def vase(rng: np.random.Generator):
@@ -62,3 +64,30 @@ def vase(rng: np.random.Generator):
 @hookimpl
 def md_register_shapes(register):
     register("vase", vase, description="revolved vase with a hollow body (example plugin)")
+
+
+class TrailingDDIM(SamplerBase):
+    """Deterministic DDIM (eta 0) on "trailing" timesteps: round(T - i T / n) - 1 for
+    i = 0 .. n-1, so the first step starts from the last label, T - 1 (pure noise).
+
+    Built only on md's public sampler base: the schedule, the clipped x0 prediction and the
+    step bookkeeping come from :class:`mdcore.diffusion.sampler.SamplerBase`.
+    """
+
+    def _spaced(self, num_timesteps: int, n: int) -> np.ndarray:
+        return np.round(num_timesteps - np.arange(n) * num_timesteps / n).astype(np.int64) - 1
+
+    def step(self, model_output, t, x, *, noise=None, generator=None):
+        prev = self.prev_timestep(t)
+        abar_prev = self.schedule.alpha_bar(prev)
+        x0, eps = self.prediction(x, t, model_output)
+        return abar_prev**0.5 * x0 + (1 - abar_prev) ** 0.5 * eps
+
+
+@hookimpl
+def md_register_samplers(register):
+    register(
+        "ddim-trailing",
+        TrailingDDIM,
+        description="DDIM on trailing timesteps, from T-1 (example plugin)",
+    )

@@ -1,0 +1,104 @@
+"""``md bench sample``: seconds per batch and per shape of the generation loop.
+
+Random weights stand in for a trained run (the time does not depend on them): the loop is
+what ``md sample`` runs, one pass of the sampler over its steps with the denoiser, without
+refinement (which runs the same pass a second time) and without extraction.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import click
+import torch
+from tqdm import tqdm
+
+from md_cli.bench.table import Measured, measured_table, sync
+from md_cli.options import ManyValues, component_option, device_option
+from mdcore import registry
+from mdcore.diffusion.loop import generate
+from mdcore.diffusion.sampling import PRECISIONS, eps_predictor
+from mdcore.diffusion.schedule import NoiseSchedule
+from mdcore.errors import MdError
+
+
+def _model(denoiser: str, preset: str, grid, device, compile_: bool):
+    factory = registry.get("denoiser", denoiser)
+    model = factory(grid, factory.config_class.preset(preset)).to(device).eval()
+    return torch.compile(model) if compile_ else model
+
+
+def time_sampling(model, grid, sampler_name, steps, batch, precision, device) -> float:
+    """Seconds of one batch through the whole loop (after a one-step warm-up)."""
+    schedule = NoiseSchedule()
+    predict = eps_predictor(model, precision)
+    generator = torch.Generator(device).manual_seed(0)
+    x_T = torch.randn(batch, grid.num_verts, 4, device=device, generator=generator)
+    warm = registry.get("sampler", sampler_name)(schedule)
+    warm.set_timesteps(1)
+    with torch.no_grad():
+        generate(predict, warm, x_T, generator=generator)
+        sampler = registry.get("sampler", sampler_name)(schedule)
+        sampler.set_timesteps(steps)
+        sync(device)
+        began = time.perf_counter()
+        generate(predict, sampler, x_T, generator=generator)
+        sync(device)
+    return time.perf_counter() - began
+
+
+@click.command("sample")
+@click.option("--res", default=64, show_default=True, type=click.IntRange(4))
+@component_option("denoiser")
+@click.option("--preset", default="paper", show_default=True)
+@click.option("--sampler", "samplers", cls=ManyValues, default=("ddim",), show_default=True)
+@click.option(
+    "--steps",
+    cls=ManyValues,
+    type=click.IntRange(1),
+    default=(100,),
+    show_default=True,
+    help="steps per sampler, in the order of --sampler (one value: all)",
+)
+@click.option("--batch", default=4, show_default=True, type=click.IntRange(1))
+@click.option("--precision", type=click.Choice(PRECISIONS), default="fp32", show_default=True)
+@click.option("--compile", "compile_", is_flag=True, help="torch.compile the denoiser.")
+@device_option
+def command(res, denoiser, preset, samplers, steps, batch, precision, compile_, device) -> None:
+    """Time the generation loop: seconds per batch and per shape, random weights.
+
+    \b
+    Example:
+      md bench sample --res 16 --preset tiny --sampler ddim ddpm --steps 20 100 --device cpu
+      md bench sample --res 64 --preset paper --sampler ddpm ddim --steps 1000 100 \\
+          --batch 16 --precision bf16 --compile --device cuda
+    """
+    if len(steps) not in (1, len(samplers)):
+        raise MdError(f"give one --steps value or one per sampler ({len(samplers)})")
+    steps = steps * len(samplers) if len(steps) == 1 else steps
+    for name in samplers:
+        registry.get("sampler", name)  # unknown names fail before any timing
+    denoiser = registry.pick("denoiser", denoiser, device)
+    grid = registry.get("grid", registry.pick("grid", "auto", device))(resolution=res)
+    model = _model(denoiser, preset, grid, device, compile_)
+    rows = []
+    with tqdm(total=len(samplers), desc="bench sample", file=sys.stderr, leave=False) as bar:
+        for name, n in zip(samplers, steps, strict=True):
+            row = Measured(
+                {
+                    "grid": grid.key,
+                    "denoiser": f"{denoiser}/{preset}",
+                    "sampler": name,
+                    "steps": str(n),
+                    "batch": str(batch),
+                    "precision": precision + (" compiled" if compile_ else ""),
+                    "device": str(device),
+                }
+            )
+            seconds = time_sampling(model, grid, name, n, batch, precision, device)
+            row.values["s/batch"] = seconds
+            row.values["s/shape"] = seconds / batch
+            rows.append(row)
+            bar.update()
+    click.echo(measured_table(rows, {"s/batch": ".3f", "s/shape": ".3f"}))

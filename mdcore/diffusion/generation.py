@@ -1,0 +1,97 @@
+"""From noise to clean meshes, the paper's way, array-generic (numpy or torch).
+
+``sample_grids`` runs the generation loop, rounds the SDFs to ±1 and (refinement, on by
+default) regenerates the offsets with the rounded SDFs held fixed by replacement;
+``grids_to_meshes`` extracts and cleans. The torch pipeline (``md sample``) and the torch-free
+runtime (``md_exporters.runtime``) both call these, with their own eps predictor and
+extractor.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from mdcore.diffusion.arrays import Array, as_mask, as_values, where
+from mdcore.diffusion.loop import PredictEps, generate
+from mdcore.diffusion.sampler import Sampler
+from mdcore.geometry.cleanup import CleanupConfig, postprocess
+from mdcore.geometry.mesh import Mesh
+from mdcore.geometry.tetgrid import TetGrid
+
+#: ``extract(grid, sdf [B, V], positions [B, V, 3]) -> list[Mesh]``
+Extract = Callable[[TetGrid, Array, Array], Sequence[Mesh]]
+
+#: [1, 1, 4]: the SDF channel of x [B, V, 4], what refinement holds fixed
+SDF_CHANNEL = np.array([True, False, False, False]).reshape(1, 1, 4)
+
+
+def round_sdf(x: Array) -> Array:
+    """x [B, V, 4] with the SDF channel rounded to ±1 (0 counts as outside: +1)."""
+    signs = as_values((x[..., :1] >= 0) * 2 - 1, x)
+    return where(as_mask(SDF_CHANNEL, x), signs, x)
+
+
+def seeded_noise(seeds: Sequence[int], num_verts: int) -> tuple[np.ndarray, np.ndarray]:
+    """The two starting noises of each sample, float32 [B, V, 4] each: x_T of the first pass
+    and that of the refinement pass, drawn from ``numpy.random.default_rng(seed)`` per sample.
+
+    Both the torch pipeline and the torch-free runtime start from these, so a sample depends
+    only on its seed (not on its batch, device or framework), and a deterministic sampler
+    gives the same shape in both.
+    """
+    first, second = [], []
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        first.append(rng.standard_normal((num_verts, 4)))
+        second.append(rng.standard_normal((num_verts, 4)))
+    return np.stack(first).astype(np.float32), np.stack(second).astype(np.float32)
+
+
+def sample_grids(
+    predict_eps: PredictEps,
+    sampler: Sampler,
+    x_T: Array,
+    *,
+    refine_noise: Array | None = None,
+    generator: Any = None,
+    progress: Callable[[], Any] | None = None,
+) -> Array:
+    """Grid states x [B, V, 4] with SDFs ±1, from the initial noise ``x_T`` [B, V, 4].
+
+    With ``refine_noise`` (x_T of a second pass, [B, V, 4]), the same loop runs again from it
+    and regenerates the offsets while the rounded SDFs are held fixed by replacement, so the
+    offsets agree with the final signs (the paper's refinement). ``generator`` feeds the
+    stochastic steps and the replacement's forward noising.
+    """
+    x = round_sdf(generate(predict_eps, sampler, x_T, generator=generator, progress=progress))
+    if refine_noise is None:
+        return x
+    return generate(
+        predict_eps,
+        sampler,
+        refine_noise,
+        known=x,
+        known_mask=as_mask(SDF_CHANNEL, x),
+        generator=generator,
+        progress=progress,
+    )
+
+
+def grids_to_meshes(
+    grid: TetGrid,
+    x: Array,
+    extract: Extract,
+    *,
+    deform_scale: float,
+    cleanup: CleanupConfig | None = None,
+) -> list[Mesh]:
+    """One mesh per grid state of x [B, V, 4]; ``cleanup`` (if given) removes small parts
+    and smooths. An entry with no surface gives an empty mesh (callers report it)."""
+    positions = grid.positions(x[..., 1:], deform_scale)
+    meshes = extract(grid, x[..., 0], positions)
+    if cleanup is None:
+        return list(meshes)
+    return [postprocess(mesh, cleanup) for mesh in meshes]

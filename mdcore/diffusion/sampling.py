@@ -1,0 +1,123 @@
+"""Sampling a trained checkpoint with torch: batches of grids, meshes, timings.
+
+The arithmetic is :mod:`mdcore.diffusion.generation`'s (shared with the torch-free runtime);
+this module adds the torch side: the denoiser under ``no_grad`` (bf16 autocast if asked),
+seeded generators, the registered extractor, and per-sample bookkeeping.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from mdcore import registry
+from mdcore.diffusion.generation import grids_to_meshes, sample_grids, seeded_noise
+from mdcore.diffusion.schedule import NoiseSchedule
+from mdcore.errors import MdError
+from mdcore.geometry.cleanup import CleanupConfig
+from mdcore.geometry.mesh import Mesh
+from mdcore.geometry.tetgrid import TetGrid
+
+PRECISIONS = ("fp32", "bf16")
+
+
+@dataclass(frozen=True)
+class SampleConfig:
+    """How ``md sample`` samples.
+
+    :ivar sampler: registered sampler name; ``options`` are passed to its factory (``eta``).
+    :ivar steps: sampling steps (each pass; refinement runs a second pass).
+    :ivar refine: regenerate the offsets with the rounded SDFs held fixed.
+    :ivar cleanup: remove small parts and smooth the meshes (None: raw extraction).
+    """
+
+    sampler: str = "ddim"
+    steps: int = 100
+    options: tuple[tuple[str, Any], ...] = ()
+    refine: bool = True
+    cleanup: CleanupConfig | None = CleanupConfig()
+    precision: str = "fp32"
+    batch: int = 8
+    seed: int = 0
+    extractor: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise MdError(f"precision {self.precision!r}: use one of {', '.join(PRECISIONS)}")
+        if self.batch < 1 or self.steps < 1:
+            raise MdError("--batch and --steps must be at least 1")
+
+
+@dataclass(eq=False)
+class Sample:
+    """One generated shape: its seed, grid state x [V, 4] (SDFs ±1), mesh, share of time."""
+
+    index: int
+    seed: int
+    x: torch.Tensor
+    mesh: Mesh
+    seconds: float
+
+
+def make_sampler(config: SampleConfig, schedule: NoiseSchedule):
+    """The registered sampler with its steps set."""
+    sampler = registry.get("sampler", config.sampler)(schedule, **dict(config.options))
+    sampler.set_timesteps(config.steps)
+    return sampler
+
+
+def eps_predictor(model: torch.nn.Module, precision: str) -> Callable:
+    """``predict_eps(x, t)`` for the generation loop: the network without autograd, in bf16
+    autocast when asked, returning x's dtype."""
+    device_type = next(model.parameters()).device.type
+
+    def predict(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        with torch.autocast(device_type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+            return model(x, t).to(x.dtype)
+
+    return predict
+
+
+def sample(
+    model: torch.nn.Module,
+    grid: TetGrid,
+    schedule: NoiseSchedule,
+    n: int,
+    config: SampleConfig,
+    *,
+    deform_scale: float,
+    device: torch.device,
+    on_step: Callable[[], Any] | None = None,
+) -> list[Sample]:
+    """``n`` samples in batches of ``config.batch``; sample i starts from the noises of seed
+    ``config.seed + i`` (:func:`~mdcore.diffusion.generation.seeded_noise`), and each batch's
+    stochastic draws come from a generator seeded by its first sample's seed."""
+    sampler = make_sampler(config, schedule)
+    extractor = registry.get("extractor", registry.pick("extractor", config.extractor, device))()
+    predict = eps_predictor(model, config.precision)
+    samples: list[Sample] = []
+    for start in range(0, n, config.batch):
+        seeds = [config.seed + i for i in range(start, min(n, start + config.batch))]
+        began = time.perf_counter()
+        generator = torch.Generator(device).manual_seed(seeds[0])
+        x_T, x_R = (torch.from_numpy(a).to(device) for a in seeded_noise(seeds, grid.num_verts))
+        with torch.no_grad():
+            x = sample_grids(
+                predict,
+                sampler,
+                x_T,
+                refine_noise=x_R if config.refine else None,
+                generator=generator,
+                progress=on_step,
+            )
+            meshes = grids_to_meshes(
+                grid, x, extractor.extract, deform_scale=deform_scale, cleanup=config.cleanup
+            )
+        seconds = (time.perf_counter() - began) / len(seeds)
+        for i, (seed, state, mesh) in enumerate(zip(seeds, x, meshes, strict=True)):
+            samples.append(Sample(start + i, seed, state.cpu(), mesh.detach().to("cpu"), seconds))
+    return samples

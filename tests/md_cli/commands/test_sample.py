@@ -1,0 +1,132 @@
+"""md sample: files out, determinism, empty samples, third-party samplers."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from click.testing import CliRunner
+
+from md_cli.main import build_cli
+from mdcore.records.record import load_record, record_to_mesh
+from tests.conftest import run_md
+
+
+@pytest.fixture(scope="module")
+def cli():
+    return build_cli()
+
+
+def sample(cli, run, out, *args):
+    result = CliRunner().invoke(
+        cli, ["sample", str(run), "--out", str(out), "--device", "cpu", *args]
+    )
+    assert result.exit_code == 0, result.output
+    return result
+
+
+def test_sample_writes_meshes_records_preview_and_a_log(cli, tiny_unet_run, tmp_path):
+    sample(cli, tiny_unet_run, tmp_path, "--n", "3", "--steps", "4", "--batch", "2", "--raw")
+    lines = [json.loads(line) for line in (tmp_path / "samples.jsonl").read_text().splitlines()]
+    assert [line["seed"] for line in lines] == [0, 1, 2]
+    assert {line["sampler"] for line in lines} == {"ddim"} and lines[0]["steps"] == 4
+    assert (tmp_path / "preview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for line in lines:
+        record = load_record(tmp_path / line["record"])
+        assert set(record.sdf.unique().tolist()) <= {-1.0, 1.0}
+        assert record.grid == "bcc" and record.resolution == 8
+        if line["mesh"] is None:
+            assert line["faces"] == 0
+            continue
+        mesh = trimesh.load(tmp_path / line["mesh"], process=False)
+        assert len(mesh.faces) == line["faces"] > 0
+        # the record is the grid state the (raw) mesh was extracted from
+        again = record_to_mesh(record)
+        assert np.array_equal(np.asarray(mesh.faces), again.faces.numpy())
+        # records hold float16 offsets: the re-extracted vertices agree to that precision
+        np.testing.assert_allclose(np.asarray(mesh.vertices), again.verts.numpy(), atol=2e-3)
+
+
+def test_same_seed_same_files(cli, tiny_unet_run, tmp_path):
+    common = ("--n", "3", "--steps", "4", "--seed", "7")
+    for name in ("a", "b"):
+        sample(cli, tiny_unet_run, tmp_path / name, *common, "--batch", "2", "--no-preview")
+    for name, batch in (("plain-2", "2"), ("plain-1", "1")):
+        sample(
+            cli,
+            tiny_unet_run,
+            tmp_path / name,
+            *common,
+            "--batch",
+            batch,
+            "--no-refine",
+            "--no-preview",
+        )
+    sample(cli, tiny_unet_run, tmp_path / "other-seed", *common[:4], "--seed", "8", "--no-preview")
+    names = sorted(p.name for p in (tmp_path / "a").glob("sample_*.obj"))
+    assert names
+    for name in names:
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+        # without refinement (whose replacement noise is drawn per batch), a DDIM sample
+        # depends on its seed alone, not on its batch (up to the convolutions' rounding)
+        a = trimesh.load(tmp_path / "plain-2" / name, process=False)
+        c = trimesh.load(tmp_path / "plain-1" / name, process=False)
+        assert np.array_equal(a.faces, c.faces)
+        np.testing.assert_allclose(a.vertices, c.vertices, atol=1e-5)
+    first = (tmp_path / "a" / names[0]).read_bytes()
+    assert first != (tmp_path / "other-seed" / names[0]).read_bytes()
+
+
+def test_an_empty_sample_is_reported_not_dropped(cli, tiny_unet_run, tmp_path, monkeypatch):
+    from mdcore.diffusion import sampling
+
+    def all_outside(predict, sampler, x_T, **kwargs):
+        return torch.cat([torch.ones_like(x_T[..., :1]), torch.zeros_like(x_T[..., 1:])], -1)
+
+    monkeypatch.setattr(sampling, "sample_grids", all_outside)
+    result = sample(cli, tiny_unet_run, tmp_path, "--n", "2", "--steps", "2")
+    assert "sample 0 (seed 0) came out empty: no surface" in result.output
+    assert "0 meshes, 2 empty" in result.output
+    lines = [json.loads(line) for line in (tmp_path / "samples.jsonl").read_text().splitlines()]
+    assert [(line["faces"], line["mesh"]) for line in lines] == [(0, None), (0, None)]
+    assert len(list(tmp_path.glob("*.safetensors"))) == 2 and not list(tmp_path.glob("*.obj"))
+
+
+def test_bad_inputs_are_one_line(cli, tmp_path):
+    result = CliRunner().invoke(cli, ["sample", str(tmp_path), "--out", str(tmp_path / "o")])
+    assert result.exit_code == 1 and "config.json is missing" in result.output
+    assert "Traceback" not in result.output
+    (tmp_path / "file").write_text("x")
+    result = CliRunner().invoke(cli, ["sample", str(tmp_path), "--out", str(tmp_path / "file")])
+    assert result.exit_code == 1 and "is a file" in result.output
+
+
+def test_a_third_party_sampler_is_usable(tiny_unet_run, example_plugin, tmp_path):
+    out = tmp_path / "s"
+    result = run_md(
+        "sample",
+        str(tiny_unet_run),
+        "--out",
+        str(out),
+        "--n",
+        "2",
+        "--steps",
+        "3",
+        "--sampler",
+        "ddim-trailing",
+        "--device",
+        "cpu",
+        "--no-preview",
+        pythonpath=example_plugin,
+    )
+    assert result.returncode == 0, result.stderr
+    lines = [json.loads(line) for line in (out / "samples.jsonl").read_text().splitlines()]
+    assert {line["sampler"] for line in lines} == {"ddim-trailing"}
+    assert any(
+        isinstance(trimesh.load(out / line["mesh"]), trimesh.Trimesh)
+        for line in lines
+        if line["mesh"]
+    )

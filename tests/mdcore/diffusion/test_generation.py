@@ -1,0 +1,93 @@
+"""Rounding, refinement and extraction around the generation loop (numpy and torch)."""
+
+import numpy as np
+import pytest
+import torch
+
+from md_plugins.extractors.marching_tets import MarchingTets
+from md_plugins.grids.bcc import build
+from md_plugins.samplers.ddim import DDIMSampler
+from mdcore.diffusion.generation import grids_to_meshes, round_sdf, sample_grids, seeded_noise
+from mdcore.diffusion.schedule import NoiseSchedule
+from mdcore.geometry.cleanup import CleanupConfig
+from mdcore.geometry.marching_tets_numpy import extract_numpy
+
+GRID = build(8)
+
+
+def ball_predictor(grid):
+    """The exact eps for data that is one ball (sdf -1 inside radius 0.3, offsets 0): the
+    generation loop then has a known answer."""
+    schedule = NoiseSchedule()
+    x0 = np.zeros((grid.num_verts, 4), np.float32)
+    x0[:, 0] = np.where(np.linalg.norm(grid.verts, axis=1) < 0.3, -1.0, 1.0)
+
+    def predict(x, t):
+        target = np.broadcast_to(x0, x.shape)
+        if isinstance(x, torch.Tensor):
+            return schedule.x0_to_eps(x, t, torch.tensor(target, dtype=x.dtype))
+        return schedule.x0_to_eps(x, t, target.astype(x.dtype))
+
+    return predict, x0
+
+
+def sampler(steps=10):
+    s = DDIMSampler(NoiseSchedule())
+    s.set_timesteps(steps)
+    return s
+
+
+def test_round_sdf_gives_signs_and_keeps_offsets():
+    x = np.array([[[-0.2, 0.1, 0.2, 0.3], [0.0, -0.5, 0.0, 1.0], [3.0, 0, 0, 0]]], np.float32)
+    rounded = round_sdf(x)
+    assert rounded[..., 0].tolist() == [[-1.0, 1.0, 1.0]]  # 0 counts as outside
+    np.testing.assert_array_equal(rounded[..., 1:], x[..., 1:])
+    assert rounded.dtype == np.float32
+    torch.testing.assert_close(round_sdf(torch.from_numpy(x)), torch.from_numpy(rounded))
+
+
+def test_seeded_noise_depends_on_the_seed_alone():
+    a, a_refine = seeded_noise([3, 4], GRID.num_verts)
+    b, _ = seeded_noise([4], GRID.num_verts)
+    np.testing.assert_array_equal(a[1], b[0])  # batch-independent
+    assert a.dtype == np.float32 and a.shape == (2, GRID.num_verts, 4)
+    assert not np.allclose(a, a_refine)
+
+
+def test_refinement_never_changes_the_signs_it_was_given():
+    rng = np.random.default_rng(0)
+
+    def noisy(x, t):  # a model that is wrong in a sign-changing way, so signs are not trivial
+        return 0.7 * x + 0.1 * np.sin(7 * x + t[:, None, None] / 100)
+
+    x_T, x_R = seeded_noise([0, 1, 2], GRID.num_verts)
+    plain = sample_grids(noisy, sampler(), x_T)
+    refined = sample_grids(noisy, sampler(), x_T, refine_noise=x_R, generator=rng)
+    assert set(np.unique(plain[..., 0])) == {-1.0, 1.0}
+    np.testing.assert_array_equal(refined[..., 0], plain[..., 0])
+    assert not np.allclose(refined[..., 1:], plain[..., 1:])  # the offsets were regenerated
+
+
+def test_an_exact_model_generates_its_one_shape_in_numpy_and_torch():
+    predict, x0 = ball_predictor(GRID)
+    x_T, x_R = seeded_noise([5], GRID.num_verts)
+    for x_start, x_refine in ((x_T, x_R), (torch.from_numpy(x_T), torch.from_numpy(x_R))):
+        x = sample_grids(predict, sampler(), x_start, refine_noise=x_refine)
+        x = np.asarray(x)
+        np.testing.assert_array_equal(x[0, :, 0], x0[:, 0])
+        np.testing.assert_allclose(x[0, :, 1:], 0.0, atol=1e-4)
+
+
+@pytest.mark.parametrize("cleanup", [None, CleanupConfig()])
+def test_grids_to_meshes_is_the_same_with_either_extractor(cleanup):
+    predict, x0 = ball_predictor(GRID)
+    x = np.stack([x0, -np.abs(x0)])  # a ball, and a grid with no surface
+    x[0, :, 1:] = np.random.default_rng(1).uniform(-0.3, 0.3, (GRID.num_verts, 3))
+    numpy_meshes = grids_to_meshes(GRID, x, extract_numpy, deform_scale=1.0, cleanup=cleanup)
+    torch_meshes = grids_to_meshes(
+        GRID, torch.from_numpy(x), MarchingTets().extract, deform_scale=1.0, cleanup=cleanup
+    )
+    assert numpy_meshes[0].num_faces > 50 and numpy_meshes[1].is_empty
+    for a, b in zip(numpy_meshes, torch_meshes, strict=True):
+        np.testing.assert_array_equal(a.faces, b.faces.numpy())
+        np.testing.assert_allclose(a.verts, b.verts.numpy(), atol=1e-6)

@@ -1,0 +1,48 @@
+"""Small datasets and trained runs for the tests of sampling, export and the runtime."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mdcore import get
+from mdcore.records.manifest import Manifest
+from mdcore.records.record import GridRecord, save_record
+
+
+def synthetic_dataset(folder: Path, *, resolution: int = 8, n: int = 4, seed: int = 0) -> Path:
+    """``n`` records of balls of random centre and radius (sdf ±1, small random offsets),
+    listed ok in the manifest: what training reads, without fitting."""
+    grid = get("grid", "bcc")(resolution=resolution)
+    rng = np.random.default_rng(seed)
+    manifest = Manifest(folder)
+    for i in range(n):
+        centre = rng.uniform(-0.1, 0.1, 3)
+        radius = rng.uniform(0.2, 0.35)
+        inside = np.linalg.norm(grid.verts - centre, axis=1) < radius
+        record = GridRecord(
+            sdf=torch.from_numpy(np.where(inside, -1.0, 1.0).astype(np.float32)),
+            deform=torch.from_numpy(rng.uniform(-0.3, 0.3, (grid.num_verts, 3)).astype(np.float32)),
+            grid=grid.name,
+            resolution=resolution,
+            deform_scale=1.0,
+            metadata={"source": f"ball_{i}.obj"},
+        )
+        name = f"ball_{i:04d}.safetensors"
+        save_record(folder / name, record)
+        manifest.append({"source": f"ball_{i}.obj", "record": name, "status": "ok"})
+    return folder
+
+
+def train_tiny(data: Path, run: Path, *, denoiser: str = "unet3d", steps: int = 8) -> Path:
+    """A few steps of the ``tiny`` preset: weights that are not the zero-initialised ones."""
+    from mdcore.train.data import GridDataset
+    from mdcore.train.loop import train
+
+    options = {"steps": steps, "batch": 2, "checkpoint_every": steps, "lr": 1e-3}
+    train(GridDataset.load(data), run, denoiser=denoiser, preset="tiny", options=options)
+    assert json.loads((run / "config.json").read_text())["step"] == steps
+    return run
