@@ -74,6 +74,8 @@ def eps_predictor(model: torch.nn.Module, precision: str) -> Callable:
     """``predict_eps(x, t)`` for the generation loop: the network without autograd, in bf16
     autocast when asked, returning x's dtype."""
     device_type = next(model.parameters()).device.type
+    # every step has the same shapes: let cuDNN time its convolution algorithms once
+    torch.backends.cudnn.benchmark = device_type == "cuda"
 
     def predict(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         with torch.autocast(device_type, dtype=torch.bfloat16, enabled=precision == "bf16"):

@@ -196,6 +196,8 @@ class Trainer:
         self.device = device
         self.info = info = info or DistInfo()
         info.local_batch(config.batch)  # refuses a batch the processes cannot share evenly
+        # every step has the same shapes: let cuDNN time its convolution algorithms once
+        torch.backends.cudnn.benchmark = device.type == "cuda"
         runner = distributed.wrap(model, info, device)
         self.runner = torch.compile(runner) if config.compile else runner
         self.optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
