@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import importlib
+import signal
 import sys
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import click
 
@@ -64,13 +67,36 @@ def build_cli() -> click.Group:
     return cli
 
 
+@contextmanager
+def _ctrl_c_held() -> Iterator[None]:
+    """Hold Ctrl-C until the block ends, then raise it. Libraries md imports catch every
+    exception around their optional imports (trimesh: BaseException), so a Ctrl-C landing
+    mid-import was swallowed and md ran on, half-imported. (A handler, not a signal mask:
+    numpy's BLAS threads, already running, would take a masked signal for the process.)"""
+    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield  # Ctrl-C ignored or handled by whoever started md: leave it so
+        return
+    caught: list[int] = []
+    signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if caught:
+        raise KeyboardInterrupt
+
+
 def main() -> None:
     warnings.showwarning = _show_warning
     try:
-        app = build_cli()
+        with _ctrl_c_held():
+            app = build_cli()
     except MdError as exc:
         click.echo(f"Error: {exc}", err=True)
         sys.exit(1)
+    except KeyboardInterrupt:
+        click.echo("md: interrupted", err=True)
+        sys.exit(130)
     app(prog_name="md")
 
 

@@ -3,15 +3,25 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import click
+from tqdm import tqdm
 
 from md_cli.options import component_option, device_option
 from md_cli.progress import shape_bar
 from mdcore import registry
+from mdcore.atomic import ensure_folder
 from mdcore.fit.config import PRESETS, fit_config
-from mdcore.fit.dataset import Shard, find_sources, fit_dataset
+from mdcore.fit.dataset import (
+    FitInterrupted,
+    FitStopped,
+    FitSummary,
+    Shard,
+    find_sources,
+    fit_dataset,
+)
 from mdcore.fit.fitter import make_fitter
 
 
@@ -24,7 +34,12 @@ def _default_shard() -> str:
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--out", "-o", required=True, type=click.Path(path_type=Path), help="Dataset folder.")
 @component_option("grid")
-@click.option("--res", default="64", show_default=True, help="Grid resolution or preset.")
+@click.option(
+    "--res",
+    default="64",
+    show_default=True,
+    help="Grid resolution or preset (bcc: an even R from 4 to 256; memory grows as R^3).",
+)
 @click.option("--preset", type=click.Choice(sorted(PRESETS)), default="default", show_default=True)
 @component_option("renderer")
 @component_option("extractor")
@@ -42,8 +57,9 @@ def command(
     """Fit a tet grid to each mesh in INPUTS (files or folders, searched recursively).
 
     Writes one .safetensors record per shape and manifest.jsonl to --out. A rerun skips
-    shapes already done; a bad mesh is recorded as failed and the run goes on; the exit
-    code is 1 if any shape failed.
+    shapes already done (their record and mesh unchanged, by sha256); a bad mesh is recorded
+    as failed and the run goes on; the exit code is 1 if any shape failed, 130 on Ctrl-C
+    (every record written so far is kept: rerun to resume). See docs/reliability.md.
 
     \b
     Example:
@@ -52,15 +68,40 @@ def command(
       md fit shapenet/03001627 --out grids --device cuda --batch 16 --shard 0/4
     """
     run_device = device
+    take = Shard.parse(shard or _default_shard())
+    sources = find_sources(inputs)
+    ensure_folder(out)  # a file or an unwritable folder fails now, not after the first fit
     grid_name = registry.pick("grid", grid, device)
     tet_grid = registry.get("grid", grid_name)(resolution=int(res) if res.isdigit() else res)
     config = fit_config(preset, init=init)
     if iters is not None:
         first = round(iters * config.iters_sdf / (config.iters_sdf + config.iters_offsets))
         config = fit_config(preset, init=init, iters_sdf=first, iters_offsets=iters - first)
-    sources = Shard.parse(shard or _default_shard()).select(find_sources(inputs))
     fitter = make_fitter(tet_grid, config, run_device, renderer=renderer, extractor=extractor)
-    with shape_bar(len(sources), "fit") as bar:
+    try:
+        summary = _fit(sources, out, fitter, batch, take)
+    except FitInterrupted as stop:
+        _report(stop.summary, out)
+        click.echo(
+            "md fit: interrupted; the records listed ok in manifest.jsonl are whole, "
+            "rerun the same command to resume",
+            err=True,
+        )
+        raise SystemExit(130) from None
+    except FitStopped as stop:
+        _report(stop.summary, out)
+        raise
+    _report(summary, out)
+    if preview and summary.fitted_records:
+        from mdcore.fit.dataset import write_fit_preview
+
+        write_fit_preview(summary.fitted_records[:4], out / "preview.png", device=run_device)
+    if summary.failed:
+        raise SystemExit(1)
+
+
+def _fit(sources, out: Path, fitter, batch: int, take: Shard) -> FitSummary:
+    with shape_bar(len(take.select(sources)), "fit") as bar:
 
         def show(summary):
             bar.set_postfix(
@@ -69,13 +110,19 @@ def command(
                 median_chamfer=f"{summary.median_chamfer:.2e}",
             )
 
-        summary = fit_dataset(
-            sources, out, fitter, batch=batch, on_shape=show, on_progress=bar.update
+        return fit_dataset(
+            sources,
+            out,
+            fitter,
+            batch=batch,
+            shard=take,
+            on_shape=show,
+            on_progress=bar.update,
+            on_note=lambda text: tqdm.write(f"md: {text}", file=sys.stderr),
         )
-    if preview and summary.fitted_records:
-        from mdcore.fit.dataset import write_fit_preview
 
-        write_fit_preview(summary.fitted_records[:4], out / "preview.png", device=run_device)
+
+def _report(summary: FitSummary, out: Path) -> None:
     click.echo(
         f"{summary.done} fitted, {summary.skipped} already done, {len(summary.failed)} failed; "
         f"median chamfer {summary.median_chamfer:.3e}; "
@@ -83,5 +130,3 @@ def command(
     )
     for source, error in summary.failed:
         click.echo(f"failed: {source}: {error}", err=True)
-    if summary.failed:
-        raise SystemExit(1)

@@ -11,7 +11,7 @@ import click
 import numpy as np
 
 from mdcore import registry
-from mdcore.atomic import atomic_write_text
+from mdcore.atomic import atomic_write_text, ensure_folder
 from mdcore.errors import MdError
 from mdcore.geometry.procedural import make_instance, split_for
 
@@ -90,7 +90,7 @@ def command(family: str, count: int, seed: int, out: Path, fmt: str, test_fracti
     from mdcore.geometry.mesh_io import save_mesh
 
     _check_family(family)
-    out.mkdir(parents=True, exist_ok=True)
+    ensure_folder(out)
     lines = []
     tests = 0
     for index in tqdm(range(count), desc=f"md shapes {family}", unit="shape", file=sys.stderr):

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from mdcore.atomic import atomic_write_bytes
+from mdcore.atomic import atomic_write_bytes, check_writable
 from mdcore.errors import MdError, MeshError
 from mdcore.geometry.mesh import Mesh
 
@@ -175,23 +175,41 @@ def load_mesh(path: str | os.PathLike, *, normalize: bool = True) -> Mesh:
 _normalize = normalize  # load_mesh's keyword shadows the function inside its body
 
 
-def save_mesh(mesh: Mesh | trimesh.Trimesh, path: str | os.PathLike) -> Path:
-    """Write ``mesh`` as .obj, .ply (binary) or .glb, chosen by suffix.
-
-    The file appears whole or not at all (temp file + ``os.replace``); missing parent
-    folders are created.
-
-    :returns: the path written.
-    :raises MdError: an unsupported suffix.
-    """
-    path = Path(path)
+def _write_type(path: Path) -> str:
     file_type = WRITE_FORMATS.get(path.suffix.lower())
     if file_type is None:
         raise MdError(
             f"{path}: cannot write {path.suffix or '(no suffix)'!r} files; "
             f"use one of {' '.join(WRITE_FORMATS)}"
         )
+    return file_type
+
+
+def check_mesh_output(path: str | os.PathLike) -> None:
+    """Raise now if :func:`save_mesh` could not write ``path`` (suffix, a folder of that name,
+    an unwritable folder), so a verb fails before its expensive work."""
+    _write_type(Path(path))
+    check_writable(path)
+
+
+def save_mesh(mesh: Mesh | trimesh.Trimesh, path: str | os.PathLike) -> Path:
+    """Write ``mesh`` as .obj, .ply (binary) or .glb, chosen by suffix.
+
+    The file appears whole or not at all (temp file + ``os.replace``, see
+    :mod:`mdcore.atomic`); missing parent folders are created.
+
+    :returns: the path written.
+    :raises MdError: an unsupported suffix or an unwritable path.
+    :raises MeshError: NaN or infinite vertices (a file of them opens nowhere).
+    """
+    path = Path(path)
+    file_type = _write_type(path)
     tm = mesh.to_trimesh() if isinstance(mesh, Mesh) else mesh
+    bad = ~np.isfinite(np.asarray(tm.vertices)).all(axis=1)
+    if bad.any():
+        raise MeshError(
+            f"{path}: refusing to write a mesh with {int(bad.sum())} NaN or infinite vertices"
+        )
     return atomic_write_bytes(path, _encode(tm, file_type))
 
 

@@ -69,7 +69,11 @@ def nearest(query: torch.Tensor, points: torch.Tensor, block: int = 2**28) -> to
     :param block: most distances held at once on an accelerator (bounds memory).
     :returns: [N] or [B, N] int64 indices into ``points``.
 
-    A KD-tree on the CPU, blocked brute force elsewhere (where it is faster).
+    A KD-tree on the CPU, blocked brute force elsewhere (where it is faster). The query runs
+    on one thread (``workers=1``): scipy's worker threads, torn down by Ctrl-C mid-query,
+    could crash the process instead of raising KeyboardInterrupt, and they bought nothing —
+    building the tree dominates (20k queries into 80k points: 52 ms with 1 or all threads on
+    2 cores) while torch's own threads already keep the other cores busy.
     """
     if query.dim() == 2:
         return nearest(query[None], points[None], block)[0]
@@ -77,7 +81,7 @@ def nearest(query: torch.Tensor, points: torch.Tensor, block: int = 2**28) -> to
         from scipy.spatial import cKDTree
 
         rows = [
-            cKDTree(p.detach().double().numpy()).query(q.detach().double().numpy(), workers=-1)[1]
+            cKDTree(p.detach().double().numpy()).query(q.detach().double().numpy(), workers=1)[1]
             for q, p in zip(query, points, strict=True)
         ]
         return torch.as_tensor(np.stack(rows), dtype=torch.int64)

@@ -87,6 +87,11 @@ class TetGrid:
         i, j, k = self.lattice_index.T
         return (i * r + j) * r + k
 
+    def __deepcopy__(self, memo: dict) -> TetGrid:
+        # immutable and shared: a copied network keeps its grid (and the device tables,
+        # some of which, like Warp's, cannot be copied at all)
+        return self
+
     def memo(self, key: Hashable, build: Callable[[], T]) -> T:
         """``build()`` once per key for this grid: where every per-(grid, device) table that
         extractors and networks derive from the grid is kept, so it lives as long as the grid."""

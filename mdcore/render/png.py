@@ -55,11 +55,9 @@ def _chunk(kind: bytes, data: bytes) -> bytes:
 
 
 def write_png(path: str | os.PathLike, image) -> Path:
-    """Write ``image`` (see :func:`encode_png`) to ``path`` atomically; parents are created."""
-    path = Path(path)
-    data = encode_png(image)
-    try:
-        atomic_write_bytes(path, data)
-    except OSError as exc:
-        raise MdError(f"cannot write {path}: {exc.strerror or exc}") from None
-    return path
+    """Write ``image`` (see :func:`encode_png`) to ``path`` atomically; parents are created.
+
+    Concurrent writers of one path each use their own temp file, so a reader sees one whole
+    image. :raises WriteError: naming the path and the fix.
+    """
+    return atomic_write_bytes(Path(path), encode_png(image))

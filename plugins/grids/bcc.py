@@ -34,13 +34,18 @@ FORMAT_VERSION = 1
 #: grids at least this large are cached on disk (smaller ones build in milliseconds)
 DISK_CACHE_MIN_RESOLUTION = 64
 
+#: largest R accepted: the tables take about 150 bytes per lattice site (2.5 GB at R=256,
+#: 20 GB at 512) before a fit or a denoiser adds its own copies
+MAX_RESOLUTION = 256
+
 _FIELDS = ("verts", "tets", "edges", "tet_edges", "lattice_index")
 
 _memo: dict[int, TetGrid] = {}
 
 
 def resolve_resolution(resolution: int | str) -> int:
-    """R from an integer or a preset name; raises :class:`MdError` unless even and >= 4."""
+    """R from an integer or a preset name; raises :class:`MdError` unless even and in
+    [4, :data:`MAX_RESOLUTION`]."""
     if isinstance(resolution, str):
         key = resolution.strip().lower()
         if key in PRESETS:
@@ -58,7 +63,20 @@ def resolve_resolution(resolution: int | str) -> int:
         raise MdError(
             f"bcc resolution must be an even integer >= 4, got {resolution}; try 32 or 64"
         )
+    if resolution > MAX_RESOLUTION:
+        gigabytes = 150 * float(resolution) ** 3 / 1e9
+        raise MdError(
+            f"bcc resolution {resolution} is above the limit of {MAX_RESOLUTION}: its tables "
+            f"alone would take about {gigabytes:,.1f} GB of memory; use {MAX_RESOLUTION} or less"
+        )
     return int(resolution)
+
+
+def num_verts(resolution: int | str) -> int:
+    """V of the grid of resolution R, without building it: the R^3/4 sites of the BCC
+    lattice less the two corners that no tet reaches (checked against :func:`build`)."""
+    r = resolve_resolution(resolution)
+    return r**3 // 4 - 2
 
 
 def bcc_grid(resolution: int | str = "default") -> TetGrid:
@@ -73,6 +91,9 @@ def bcc_grid(resolution: int | str = "default") -> TetGrid:
         grid = _load_or_build(r)
         _memo[r] = grid
     return grid
+
+
+bcc_grid.num_verts = num_verts  # lets a record's vertex count be checked before building
 
 
 # construction ---------------------------------------------------------------------------
@@ -242,5 +263,7 @@ def md_register_grids(register) -> None:
     register(
         NAME,
         bcc_grid,
-        description=f"body-centred cubic tet grid, any even R >= 4 (presets: {presets})",
+        description=(
+            f"body-centred cubic tet grid, any even R in [4, {MAX_RESOLUTION}] (presets: {presets})"
+        ),
     )

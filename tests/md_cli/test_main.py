@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import time
+
 import click
+import pytest
 from click.testing import CliRunner
 
 import mdcore
@@ -50,3 +53,37 @@ def test_many_values_option_takes_words_up_to_the_next_option():
     assert out == "(32, 64, 128) ('x', 'y') ('a',)\n"
     assert runner.invoke(probe, []).output == "(32,) ('torch',) ()\n"
     assert runner.invoke(probe, ["--res", "8", "--res", "16"]).output == "(8, 16) ('torch',) ()\n"
+
+
+def test_ctrl_c_in_any_verb_is_one_line_and_exit_code_130():
+    cli = build_cli()
+
+    @click.command("interrupt-for-test")
+    def interrupt():
+        raise KeyboardInterrupt
+
+    cli.add_command(interrupt)
+    try:
+        result = CliRunner().invoke(cli, ["interrupt-for-test"])
+    finally:
+        cli.commands.pop("interrupt-for-test")
+    assert (result.exit_code, result.output) == (130, "md: interrupted\n")
+
+
+def test_ctrl_c_during_start_up_is_held_until_the_imports_are_done():
+    import os
+    import signal
+
+    from md_cli.main import _ctrl_c_held
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a shell
+    reached_the_end = False
+    try:
+        with pytest.raises(KeyboardInterrupt), _ctrl_c_held():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)  # the handler runs here, and must not raise
+            reached_the_end = True
+        assert reached_the_end
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, previous)

@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import errno
 import json
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
+import torch
 import trimesh
 from click.testing import CliRunner
 
@@ -103,3 +109,157 @@ def test_demo_writes_every_stage(cli, tmp_path):
     assert (out / "grids" / "chair_0000.safetensors").is_file()
     assert len(load_trimesh(out / "meshes" / "chair_0000.obj").faces) > 100
     assert (out / "preview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# hostile input: each is one line naming the path and the fix, never a traceback ----------
+
+
+def boxes(folder, count):
+    for i in range(count):
+        save_mesh(trimesh.creation.box([0.3, 0.3, 0.2 + 0.1 * i]), folder / f"b{i}.obj")
+    return folder
+
+
+def test_out_that_is_a_file_is_refused_before_any_work(cli, tmp_path):
+    (tmp_path / "grids").write_text("not a folder")
+    result = invoke(cli, "fit", str(boxes(tmp_path / "s", 1)), "--out", str(tmp_path / "grids"))
+    assert result.exit_code == 1
+    assert (
+        result.output
+        == f"Error: {tmp_path / 'grids'} is a file, not a folder; choose another folder\n"
+    )
+
+
+@pytest.mark.parametrize(
+    ("args", "error"),
+    [
+        (["--device", "meta"], "Error: --device meta: md runs on cpu or cuda; use auto, cpu"),
+        (["--res", "100000"], "Error: bcc resolution 100000 is above the limit of 256: its "),
+        (["--res", "abc"], "Error: unknown bcc resolution 'abc'"),
+    ],
+)
+def test_bad_options_are_one_line(cli, tmp_path, args, error):
+    result = invoke(cli, "fit", str(boxes(tmp_path / "s", 1)), "--out", str(tmp_path / "o"), *args)
+    assert result.exit_code != 0
+    assert result.output.startswith(error) and len(result.output.splitlines()) == 1
+
+
+def test_a_full_disk_mid_run_keeps_the_records_and_prints_the_summary(cli, tmp_path, monkeypatch):
+    from mdcore import atomic
+
+    out = tmp_path / "grids"
+    real_replace = atomic.os.replace
+
+    def full_after_one(src, dst):
+        if (out / "b0.safetensors").exists():
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(atomic.os, "replace", full_after_one)
+    result = invoke(cli, "fit", str(boxes(tmp_path / "s", 2)), "--out", str(out), *FAST)
+    assert result.exit_code == 1
+    assert "1 fitted, 0 already done, 0 failed" in result.output
+    assert result.output.splitlines()[-1] == (
+        f"Error: cannot write {out / 'b1.safetensors'}: the disk is full; free some space and "
+        "rerun; md fit stopped there, keeping the 1 record(s) it had fitted (a rerun resumes)"
+    )
+    assert sorted(p.name for p in out.iterdir()) == ["b0.safetensors", "manifest.jsonl"]
+
+
+def test_a_full_disk_at_the_preview_is_one_line_after_the_summary(cli, tmp_path, monkeypatch):
+    from mdcore.atomic import WriteError
+    from mdcore.render import png
+
+    def full(path, data):
+        raise WriteError(f"cannot write {path}: the disk is full; free some space and rerun")
+
+    monkeypatch.setattr(png, "atomic_write_bytes", full)
+    out = tmp_path / "grids"
+    args = [a for a in FAST if a != "--no-preview"]
+    result = invoke(cli, "fit", str(boxes(tmp_path / "s", 1)), "--out", str(out), *args)
+    assert result.exit_code == 1
+    *_, summary, error = [line for line in result.output.splitlines() if line]
+    assert summary.endswith(f"s per shape -> {out}") and "1 fitted, 0 already done" in summary
+    assert (
+        error
+        == f"Error: cannot write {out / 'preview.png'}: the disk is full; free some space and rerun"
+    )
+
+
+def test_ctrl_c_exits_130_with_the_summary_and_a_consistent_manifest(cli, tmp_path, monkeypatch):
+    from mdcore.fit.fitter import Fitter
+
+    real_fit, calls = Fitter.fit, []
+
+    def fit_then_interrupt(self, targets, on_step=None):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_fit(self, targets, on_step)
+
+    monkeypatch.setattr(Fitter, "fit", fit_then_interrupt)
+    out = tmp_path / "grids"
+    result = invoke(cli, "fit", str(boxes(tmp_path / "s", 3)), "--out", str(out), *FAST)
+    assert result.exit_code == 130
+    assert "1 fitted, 0 already done, 0 failed" in result.output
+    assert "md fit: interrupted; the records listed ok in manifest.jsonl are whole" in result.output
+    lines = [json.loads(x) for x in (out / "manifest.jsonl").read_text().splitlines()]
+    assert [(x["record"], x["status"]) for x in lines] == [("b0.safetensors", "ok")]
+
+
+# md as a shell starts it: Ctrl-C raises KeyboardInterrupt even where the test runner was
+# started in the background (which makes children inherit SIGINT ignored)
+MD_WITH_CTRL_C = (
+    "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+    "sys.argv[0] = 'md'; from md_cli.main import main; main()"
+)
+
+
+def test_sigint_in_a_real_run_exits_130_without_a_traceback(tmp_path):
+    shapes, out, log = boxes(tmp_path / "s", 2), tmp_path / "grids", tmp_path / "stderr"
+    args = ["fit", str(shapes), "--out", str(out), "--res", "8", "--iters", "100000"]
+    with open(log, "w") as stderr:
+        process = subprocess.Popen(
+            [sys.executable, "-c", MD_WITH_CTRL_C, *args, "--device", "cpu", "--no-preview"],
+            stdout=subprocess.PIPE,
+            stderr=stderr,
+            text=True,
+        )
+        deadline = time.time() + 120
+        while "fit:" not in log.read_text() and time.time() < deadline:
+            time.sleep(0.1)
+        time.sleep(1.0)  # inside the optimisation loop (KD-tree queries every step)
+        process.send_signal(signal.SIGINT)
+        stdout, _ = process.communicate(timeout=120)
+    errors = log.read_text()
+    assert process.returncode == 130, errors
+    assert "Traceback" not in errors and "md fit: interrupted" in errors
+    assert stdout.startswith("0 fitted, 0 already done, 0 failed")
+    assert not (out / "manifest.jsonl").exists() and list(out.iterdir()) == []
+
+
+def test_extract_refuses_a_folder_as_output_before_extracting(cli, tmp_path):
+    (tmp_path / "mesh.obj").mkdir()
+    result = invoke(
+        cli, "extract", str(tmp_path / "r.safetensors"), "-o", str(tmp_path / "mesh.obj")
+    )
+    assert result.exit_code == 1
+    assert (
+        result.output
+        == f"Error: cannot write {tmp_path / 'mesh.obj'}: it is a folder; name a file\n"
+    )
+
+
+def test_extract_refuses_a_record_of_nan_offsets_and_writes_no_mesh(cli, tmp_path):
+    from safetensors.torch import save_file
+
+    record = tmp_path / "nan.safetensors"
+    meta = {"format_version": "1", "grid": "bcc", "resolution": "8", "deform_scale": "nan"}
+    save_file({"sdf": torch.ones(126), "deform": torch.zeros(126, 3)}, str(record), metadata=meta)
+    result = invoke(cli, "extract", str(record), "-o", str(tmp_path / "m.obj"))
+    assert result.exit_code == 1
+    assert result.output == (
+        f"Error: {record}: corrupt grid record: deform_scale is nan, expected a number in "
+        "(0, 100.0]\n"
+    )
+    assert not (tmp_path / "m.obj").exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -118,3 +119,19 @@ def test_help_has_an_example(md) -> None:
     result = md("shapes", "--help")
     assert result.exit_code == 0
     assert "Example:" in result.output and "md shapes --family chair" in result.output
+
+
+def test_files_follow_the_umask_so_a_dataset_can_be_shared(md, tmp_path: Path) -> None:
+    old = os.umask(0o002)  # a group-writable setup
+    try:
+        assert md("shapes", "--family", "mug", "--n", "2", "--out", str(tmp_path)).exit_code == 0
+    finally:
+        os.umask(old)
+    modes = {p.name: p.stat().st_mode & 0o777 for p in tmp_path.iterdir()}
+    assert modes == {"mug_0000.obj": 0o664, "mug_0001.obj": 0o664, "params.jsonl": 0o664}
+
+
+def test_out_that_is_a_file_is_one_line(md, tmp_path: Path) -> None:
+    (tmp_path / "f").write_text("")
+    result = md("shapes", "--family", "mug", "--n", "1", "--out", str(tmp_path / "f"))
+    assert result.exit_code == 2 and "is a file" in result.output

@@ -129,6 +129,25 @@ def test_bad_resolution_is_an_md_error(bad):
         bcc.bcc_grid(bad)
 
 
+def test_a_resolution_above_the_memory_bound_is_refused_before_building(monkeypatch):
+    monkeypatch.setattr(bcc, "_load_or_build", lambda r: pytest.fail(f"built R={r}"))
+    with pytest.raises(MdError) as error:
+        bcc.bcc_grid(100_000)
+    assert str(error.value) == (
+        "bcc resolution 100000 is above the limit of 256: its tables alone would take about "
+        "150,000,000.0 GB of memory; use 256 or less"
+    )
+    with pytest.raises(MdError, match="above the limit of 256"):
+        bcc.num_verts(258)
+    assert bcc.resolve_resolution(bcc.MAX_RESOLUTION) == 256
+
+
+@pytest.mark.parametrize("r", range(4, 42, 2))
+def test_num_verts_counts_without_building(r):
+    assert bcc.num_verts(r) == bcc.build(r).num_verts
+    assert mdcore.get("grid", "bcc").num_verts is bcc.num_verts
+
+
 def test_memo_returns_the_same_grid():
     assert bcc.bcc_grid(8) is bcc.bcc_grid(8)
 
@@ -164,3 +183,13 @@ def test_cache_dir_fallbacks(monkeypatch, tmp_path):
     monkeypatch.delenv("XDG_CACHE_HOME")
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
     assert bcc.cache_dir() == tmp_path / "home" / ".cache" / "meshdiffusion"
+
+
+def test_a_deep_copy_shares_the_grid_and_its_device_tables():
+    import copy
+    import ctypes
+
+    grid = bcc.bcc_grid(8)
+    grid.memo("uncopyable", lambda: ctypes.pointer(ctypes.c_int(1)))  # as Warp's tables are
+    copied = copy.deepcopy({"grid": grid, "tensors": grid.tensors()})
+    assert copied["grid"] is grid

@@ -9,9 +9,16 @@ import pytest
 import torch
 import trimesh
 
+from mdcore.atomic import WriteError
 from mdcore.errors import MdError, MeshError
 from mdcore.geometry.mesh import Mesh
-from mdcore.geometry.mesh_io import load_mesh, load_trimesh, normalize, save_mesh
+from mdcore.geometry.mesh_io import (
+    check_mesh_output,
+    load_mesh,
+    load_trimesh,
+    normalize,
+    save_mesh,
+)
 
 EXTENTS = np.array([1.0, 2.0, 3.0])
 OFFSET = np.array([5.0, -1.0, 2.0])
@@ -127,6 +134,24 @@ def test_save_refuses_an_unknown_suffix(tmp_path: Path) -> None:
     with pytest.raises(MdError, match=r"out\.stl.*'\.stl'.*\.obj \.ply \.glb"):
         save_mesh(_box(), tmp_path / "out.stl")
     assert not list(tmp_path.iterdir())
+
+
+def test_save_refuses_non_finite_vertices(tmp_path: Path) -> None:
+    box = _box()
+    box.vertices[3] = [np.nan, 0.0, 0.0]
+    with pytest.raises(MeshError, match=r"m\.obj: refusing to write a mesh with 1 NaN"):
+        save_mesh(box, tmp_path / "m.obj")
+    assert not list(tmp_path.iterdir())
+
+
+def test_an_unwritable_output_is_refused_before_any_work(tmp_path: Path) -> None:
+    (tmp_path / "out.obj").mkdir()
+    with pytest.raises(WriteError, match=r"out\.obj: it is a folder; name a file"):
+        check_mesh_output(tmp_path / "out.obj")
+    with pytest.raises(MdError, match=r"'\.stl'"):
+        check_mesh_output(tmp_path / "out.stl")
+    check_mesh_output(tmp_path / "new" / "m.ply")  # a missing folder is created
+    assert (tmp_path / "new").is_dir()
 
 
 PLY_POINTS = (
