@@ -13,6 +13,7 @@ BENCH_MODULES: tuple[str, ...] = (
     "md_cli.bench.fit",
     "md_cli.bench.train",
     "md_cli.bench.sample",
+    "md_cli.bench.onnx",
 )
 
 

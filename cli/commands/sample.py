@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import click
@@ -11,6 +13,16 @@ from md_cli.options import component_option, device_option
 from mdcore.errors import MdError
 
 FORMATS = ("obj", "ply", "glb")
+
+
+@dataclass(frozen=True)
+class Source:
+    """What the records say they came from: the model's grid, deform scale and step."""
+
+    grid: str
+    resolution: int
+    deform_scale: float
+    step: int
 
 
 @click.command("sample")
@@ -56,23 +68,29 @@ def command(
     ema,
     preview,
 ) -> None:
-    """Sample N shapes from a trained RUN (a folder md train wrote).
+    """Sample N shapes from a trained RUN (a folder md train wrote, or a model.onnx that md
+    export wrote).
 
     Writes OUT/sample_XXXX.<format> (one mesh per sample), OUT/sample_XXXX.safetensors (the
     grid state, readable by md extract), OUT/preview.png and OUT/samples.jsonl (seed,
     sampler, steps, faces, seconds per sample). Sample i starts from seed SEED + i, so the
     same seed gives the same files on the same device.
 
+    A RUN ending in .onnx is sampled by the torch-free runtime (numpy + onnxruntime on the
+    CPU, the model.json beside it read for grid and schedule); with a deterministic sampler
+    (ddim, eta 0) it gives the run's shapes. --precision and --no-ema do not apply to it: the
+    export fixed both.
+
     \b
     Example:
       md sample runs/chairs --n 16 --out samples
       md sample runs/chairs --n 64 --sampler ddpm --steps 1000 --batch 32 --device cuda -o s
+      md sample chairs.onnx --n 4 --steps 50 --out samples
     """
     from tqdm import tqdm
 
-    from mdcore.diffusion.sampling import SampleConfig, sample
+    from mdcore.diffusion.sampling import SampleConfig
     from mdcore.geometry.cleanup import CleanupConfig
-    from mdcore.train.checkpoint import load_checkpoint
 
     if out.exists() and not out.is_dir():
         raise MdError(f"--out {out} is a file; give a folder")
@@ -90,20 +108,19 @@ def command(
         batch=batch,
         seed=seed,
     )
-    checkpoint = load_checkpoint(run, device, ema=ema)
+    onnx = run.suffix == ".onnx"
+    if onnx and (precision != "fp32" or not ema):
+        raise MdError(
+            f"{run} is an ONNX export, whose weights and precision md export fixed; drop "
+            "--precision and --no-ema, or sample the run folder"
+        )
     batches = -(-count // batch)
     with tqdm(total=batches * steps * (2 if refine else 1), desc="sample", unit="step") as bar:
-        samples = sample(
-            checkpoint.model,
-            checkpoint.grid,
-            checkpoint.schedule,
-            count,
-            config,
-            deform_scale=checkpoint.config.deform_scale,
-            device=device,
-            on_step=bar.update,
-        )
-    lines = _write(samples, out, fmt, run, config, checkpoint)
+        if onnx:
+            samples, source = _sample_onnx(run, count, config, bar.update)
+        else:
+            samples, source = _sample_run(run, count, config, device, ema, bar.update)
+    lines = _write(samples, out, fmt, run, config, source)
     if preview and any(not s.mesh.is_empty for s in samples):
         from mdcore.render.sheets import render_sheet
 
@@ -118,7 +135,65 @@ def command(
     )
 
 
-def _write(samples, out: Path, fmt: str, run: Path, config, checkpoint) -> list[dict]:
+def _sample_run(run: Path, count: int, config, device, ema: bool, on_step):
+    """The torch pipeline on a run folder: samples and their source."""
+    from mdcore.diffusion.sampling import sample
+    from mdcore.train.checkpoint import load_checkpoint
+
+    checkpoint = load_checkpoint(run, device, ema=ema)
+    samples = sample(
+        checkpoint.model,
+        checkpoint.grid,
+        checkpoint.schedule,
+        count,
+        config,
+        deform_scale=checkpoint.config.deform_scale,
+        device=device,
+        on_step=on_step,
+    )
+    grid = checkpoint.grid
+    deform_scale = checkpoint.config.deform_scale
+    return samples, Source(grid.name, grid.resolution, deform_scale, checkpoint.config.step)
+
+
+def _sample_onnx(path: Path, count: int, config, on_step):
+    """The torch-free runtime on an export, batch by batch as the torch pipeline goes (sample
+    i from seed ``config.seed + i``), its numpy results turned into the same samples."""
+    import torch
+
+    from md_exporters.runtime import OnnxModel
+    from mdcore.diffusion.sampling import Sample
+    from mdcore.geometry.mesh import Mesh
+
+    model = OnnxModel.load(path)
+    samples = []
+    for start in range(0, count, config.batch):
+        seeds = [config.seed + i for i in range(start, min(count, start + config.batch))]
+        began = time.perf_counter()
+        states = model.sample_states(
+            len(seeds),
+            sampler=config.sampler,
+            steps=config.steps,
+            seed=seeds[0],
+            batch=len(seeds),
+            refine=config.refine,
+            options=dict(config.options),
+            progress=on_step,
+        )
+        meshes = model.to_meshes(states, cleanup=config.cleanup is not None)
+        seconds = (time.perf_counter() - began) / len(seeds)
+        for i, (state, mesh) in enumerate(zip(states, meshes, strict=True)):
+            mesh = Mesh(
+                torch.as_tensor(mesh.verts, dtype=torch.float32), torch.as_tensor(mesh.faces)
+            )
+            samples.append(Sample(start + i, seeds[i], torch.from_numpy(state), mesh, seconds))
+    meta = model.meta
+    grid = meta["grid"]
+    source = Source(grid["name"], int(grid["resolution"]), meta["deform_scale"], meta["step"])
+    return samples, source
+
+
+def _write(samples, out: Path, fmt: str, run: Path, config, source: Source) -> list[dict]:
     from mdcore.atomic import atomic_write_text
     from mdcore.geometry.mesh_io import save_mesh
     from mdcore.records.record import GridRecord, save_record
@@ -129,15 +204,15 @@ def _write(samples, out: Path, fmt: str, run: Path, config, checkpoint) -> list[
         record = GridRecord(
             sdf=s.x[:, 0],
             deform=s.x[:, 1:],
-            grid=checkpoint.grid.name,
-            resolution=checkpoint.grid.resolution,
-            deform_scale=checkpoint.config.deform_scale,
+            grid=source.grid,
+            resolution=source.resolution,
+            deform_scale=source.deform_scale,
             metadata={
                 "run": str(run),
                 "seed": s.seed,
                 "sampler": config.sampler,
                 "steps": config.steps,
-                "step": checkpoint.config.step,
+                "step": source.step,
             },
         )
         save_record(out / f"{stem}.safetensors", record)

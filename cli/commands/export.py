@@ -1,0 +1,35 @@
+"""``md export``: a trained run's denoiser to ONNX, with model.json for the runtime."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+
+@click.command("export")
+@click.argument("run", type=click.Path(path_type=Path))
+@click.option("--output", "-o", required=True, type=click.Path(path_type=Path), help="model.onnx")
+@click.option("--opset", default=18, show_default=True, type=click.IntRange(17, 23))
+@click.option("--ema/--no-ema", default=True, show_default=True, help="EMA or raw weights.")
+@click.option("--dtype", type=click.Choice(["fp32", "fp16"]), default="fp32", show_default=True)
+def command(run: Path, output: Path, opset: int, ema: bool, dtype: str) -> None:
+    """Export the denoiser of RUN to ONNX and check it against torch with onnxruntime.
+
+    The graph takes x [B, V, 4] float32 and t [B] int64 and returns eps; B is symbolic.
+    model.json beside it holds the grid, schedule and parity figures that the torch-free
+    runtime (python -m md_exporters.runtime) needs. An export whose onnxruntime output
+    differs from the float32 torch network by more than 1e-4 (fp16: 2e-2) relative is
+    refused, and nothing is written. fp16 halves the file of a U-Net but is not faster on
+    onnxruntime's CPU; the gnn has no fp16 export (its scatter has no fp16 CPU kernel).
+
+    \b
+    Example:
+      md export runs/chairs -o chairs.onnx
+      python -m md_exporters.runtime chairs.onnx --n 4 --out samples
+    """
+    from md_exporters.export import export_onnx
+
+    meta, parity = export_onnx(run, output, opset=opset, ema=ema, dtype=dtype)
+    figures = ", ".join(f"batch {p.batch} {p.max_rel_error:.1e}" for p in parity)
+    click.echo(f"wrote {output} and {meta.name}; onnxruntime vs torch max rel error: {figures}")

@@ -1,0 +1,265 @@
+"""The torch-free runtime: sample meshes from an exported denoiser with numpy + onnxruntime.
+
+Needs numpy, scipy, onnxruntime and trimesh, not torch: the grid, the schedule, the sampler
+steps, the generation loop (rounding and refinement included), marching tets and clean-up are
+the same modules the torch pipeline uses (their torch-free halves), so both compute the same
+shapes. ``python -m md_exporters.runtime model.onnx --n 4 --out DIR`` is its command line.
+
+Embedding it::
+
+    from md_exporters.runtime import OnnxModel
+
+    model = OnnxModel.load("model.onnx", threads=4)
+    meshes = model.sample(4, sampler="ddim", steps=50, seed=0)  # list of mdcore Mesh
+    model.write(meshes, "out")  # out/sample_0000.obj ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mdcore.diffusion.generation import grids_to_meshes, sample_grids, seeded_noise
+from mdcore.diffusion.schedule import NoiseSchedule
+from mdcore.errors import MdError
+from mdcore.geometry.cleanup import CleanupConfig
+from mdcore.geometry.marching_tets_numpy import extract_numpy
+from mdcore.geometry.mesh import Mesh
+from mdcore.geometry.tetgrid import TetGrid
+from mdcore.records.manifest import sha256_of
+
+#: the model.json format this runtime reads
+FORMAT_VERSION = 1
+
+
+class ModelFileError(MdError):
+    """A model file the runtime cannot use, named with the fix."""
+
+
+class InputError(MdError):
+    """Arrays or options the model cannot take."""
+
+
+def onnxruntime_errors() -> tuple[type[Exception], ...]:
+    """What onnxruntime raises for a graph it cannot load or run (its own classes, which
+    derive from Exception alone)."""
+    from onnxruntime.capi import onnxruntime_pybind11_state as state
+
+    names = ("Fail", "InvalidArgument", "InvalidGraph", "InvalidProtobuf", "NoSuchFile")
+    names += ("NotImplemented", "RuntimeException")
+    return tuple(getattr(state, name) for name in names if hasattr(state, name))
+
+
+def _registry():
+    """A registry of the torch-free built-ins (grid, samplers) plus installed plugins; a
+    third-party plugin that needs torch is skipped with a warning."""
+    from md_plugins import TORCH_FREE_MODULES
+    from mdcore.registry import Registry
+
+    modules = [(name, importlib.import_module(name)) for name in TORCH_FREE_MODULES]
+    return Registry(plugins=modules, builtins=False).load()
+
+
+def read_model_json(onnx_path: Path) -> dict[str, Any]:
+    """model.json beside ``onnx_path``, checked: present, this format, matching sha256."""
+    meta_path = onnx_path.with_suffix(".json")
+    if not onnx_path.is_file():
+        raise ModelFileError(f"{onnx_path}: no such model file")
+    if not meta_path.is_file():
+        raise ModelFileError(
+            f"{onnx_path} has no {meta_path.name} beside it; md export writes both, copy them "
+            "together"
+        )
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ModelFileError(f"{meta_path}: not JSON ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
+        found = meta.get("format_version") if isinstance(meta, dict) else None
+        raise ModelFileError(
+            f"{meta_path}: format version {found!r}, but this runtime reads version "
+            f"{FORMAT_VERSION}; re-export with this md (md export RUN -o {onnx_path.name})"
+        )
+    for key in ("grid", "schedule", "sha256", "deform_scale"):
+        if key not in meta:
+            raise ModelFileError(f"{meta_path}: missing {key!r}; re-export the model")
+    actual = sha256_of(onnx_path)
+    if actual != meta["sha256"]:
+        raise ModelFileError(
+            f"{onnx_path}: sha256 {actual[:12]}... does not match {meta_path.name} "
+            f"({meta['sha256'][:12]}...); the model file was changed or belongs to another export"
+        )
+    return meta
+
+
+@dataclass(eq=False)
+class OnnxModel:
+    """An exported denoiser with its grid and schedule, ready to sample."""
+
+    session: Any
+    meta: dict[str, Any]
+    grid: TetGrid
+    schedule: NoiseSchedule
+    registry: Any = field(repr=False)
+
+    @classmethod
+    def load(cls, path: str | Path, *, threads: int | None = None) -> OnnxModel:
+        import onnxruntime as ort
+
+        path = Path(path)
+        meta = read_model_json(path)
+        registry = _registry()
+        grid_meta = meta["grid"]
+        grid = registry.get("grid", grid_meta["name"])(resolution=int(grid_meta["resolution"]))
+        options = ort.SessionOptions()
+        if threads is not None:
+            options.intra_op_num_threads = threads
+        # Idle workers sleep instead of spinning: on a 2-core machine shared with other work
+        # (the app, numpy between denoiser calls) spinning took ~10% of a call's time away.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        try:
+            session = ort.InferenceSession(
+                str(path), sess_options=options, providers=["CPUExecutionProvider"]
+            )
+        except onnxruntime_errors() as exc:
+            raise ModelFileError(
+                f"{path}: onnxruntime cannot load it ({' '.join(str(exc).split())[:200]}); "
+                "re-export it with md export"
+            ) from None
+        return cls(session, meta, grid, NoiseSchedule.from_dict(meta["schedule"]), registry)
+
+    def predict_eps(self, x: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """The denoiser: x [B, V, 4] float32, t [B] int64 -> eps [B, V, 4] float32."""
+        x, t = np.asarray(x), np.asarray(t)
+        expected = (self.grid.num_verts, 4)
+        if x.ndim != 3 or tuple(x.shape[1:]) != expected or t.shape != (x.shape[0],):
+            raise InputError(
+                f"the model takes x [B, {expected[0]}, 4] and t [B]; got x {list(x.shape)} "
+                f"and t {list(t.shape)}"
+            )
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        return self.session.run(["eps"], {"x": x, "t": t.astype(np.int64)})[0]
+
+    def sample_states(
+        self,
+        n: int,
+        *,
+        sampler: str = "ddim",
+        steps: int = 50,
+        seed: int = 0,
+        batch: int = 4,
+        refine: bool = True,
+        options: dict[str, Any] | None = None,
+        progress: Callable[[], Any] | None = None,
+    ) -> np.ndarray:
+        """Grid states [n, V, 4] (SDFs ±1); sample i starts from seed ``seed + i``, and each
+        batch's stochastic draws come from a generator seeded by its first sample's seed, as
+        in ``md sample``. ``progress`` is called after every denoiser step."""
+        if n < 1 or steps < 1 or batch < 1:
+            raise InputError(f"n, steps and batch must be at least 1; got {n}, {steps}, {batch}")
+        step_fn = self.registry.get("sampler", sampler)(self.schedule, **(options or {}))
+        step_fn.set_timesteps(steps)
+        states = []
+        for start in range(0, n, batch):
+            seeds = [seed + i for i in range(start, min(n, start + batch))]
+            x_T, x_R = seeded_noise(seeds, self.grid.num_verts)
+            generator = np.random.default_rng(seeds[0])
+            states.append(
+                sample_grids(
+                    self.predict_eps,
+                    step_fn,
+                    x_T,
+                    refine_noise=x_R if refine else None,
+                    generator=generator,
+                    progress=progress,
+                )
+            )
+        return np.concatenate(states)
+
+    def to_meshes(self, states: np.ndarray, *, cleanup: bool = True) -> list[Mesh]:
+        return grids_to_meshes(
+            self.grid,
+            states,
+            extract_numpy,
+            deform_scale=float(self.meta["deform_scale"]),
+            cleanup=CleanupConfig() if cleanup else None,
+        )
+
+    def sample(self, n: int, *, cleanup: bool = True, **kwargs: Any) -> list[Mesh]:
+        """``n`` meshes (numpy arrays); see :meth:`sample_states` for the options."""
+        return self.to_meshes(self.sample_states(n, **kwargs), cleanup=cleanup)
+
+    @staticmethod
+    def write(meshes: Sequence[Mesh], out: str | Path, fmt: str = "obj") -> list[Path]:
+        """Write the non-empty meshes as ``out/sample_XXXX.<fmt>``."""
+        from mdcore.geometry.mesh_io import save_mesh
+
+        if Path(out).exists() and not Path(out).is_dir():
+            raise InputError(f"--out {out} is a file; give a folder")
+        return [
+            save_mesh(mesh, Path(out) / f"sample_{i:04d}.{fmt}")
+            for i, mesh in enumerate(meshes)
+            if not mesh.is_empty
+        ]
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value}: must be at least 1")
+    return value
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m md_exporters.runtime",
+        description="Sample meshes from an exported md denoiser (numpy + onnxruntime, no torch).",
+        epilog="example: python -m md_exporters.runtime model.onnx --n 4 --out samples",
+    )
+    parser.add_argument("model", type=Path, help="model.onnx (model.json beside it)")
+    parser.add_argument("--n", type=_positive, default=4)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--sampler", default="ddim")
+    parser.add_argument("--steps", type=_positive, default=50)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--batch", type=_positive, default=4)
+    parser.add_argument("--threads", type=_positive, default=None, help="onnxruntime threads")
+    parser.add_argument("--no-refine", action="store_true")
+    parser.add_argument("--raw", action="store_true", help="no small-part removal or smoothing")
+    parser.add_argument("--format", default="obj", choices=("obj", "ply", "glb"))
+    args = parser.parse_args(argv)
+    try:
+        began = time.perf_counter()
+        model = OnnxModel.load(args.model, threads=args.threads)
+        meshes = model.sample(
+            args.n,
+            sampler=args.sampler,
+            steps=args.steps,
+            seed=args.seed,
+            batch=args.batch,
+            refine=not args.no_refine,
+            cleanup=not args.raw,
+        )
+        written = model.write(meshes, args.out, args.format)
+    except MdError as exc:
+        print(f"Error: {exc}", file=sys.stderr)
+        return 1
+    empty = sum(mesh.is_empty for mesh in meshes)
+    print(
+        f"{len(written)} meshes ({empty} empty) in {time.perf_counter() - began:.1f} s "
+        f"-> {args.out}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
