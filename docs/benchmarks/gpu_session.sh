@@ -11,7 +11,7 @@ python3 -m pip install -q --no-index --no-deps --no-build-isolation --no-compile
     --target /tmp/mdsite . || exit 1
 export PYTHONPATH=/tmp/mdsite:/tmp/site:${PYTHONPATH:-}
 md() { python3 -m md_cli.main "$@"; }
-sections=${*:-"tests peak train sample fit"}
+sections=${*:-"tests peak train sample compile fit"}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 has() { [[ " $sections " == *" $1 "* ]]; }
 if has tests; then
@@ -39,8 +39,6 @@ PY
     echo "## train"
     md bench train --denoiser unet3d --preset paper --res 64 --batch 4 --precision fp32 bf16 \
         --steps 10 --warmup 3 --device cuda
-    md bench train --denoiser unet3d --preset paper --res 64 --batch 4 --precision bf16 \
-        --compile --steps 10 --warmup 8 --device cuda
     md bench train --denoiser unet3d --preset small --res 32 64 --batch 16 --precision bf16 \
         --steps 10 --device cuda
   fi
@@ -48,6 +46,11 @@ PY
     echo "## sample"
     md bench sample --res 64 --preset paper --sampler ddim --steps 100 --batch 16 \
         --precision bf16 --device cuda
+  fi
+  if has compile; then
+    echo "## compiled"
+    md bench train --denoiser unet3d --preset paper --res 64 --batch 4 --precision bf16 \
+        --compile --steps 10 --warmup 8 --device cuda
     md bench sample --res 64 --preset paper --sampler ddim --steps 100 --batch 16 \
         --precision bf16 --compile --device cuda
   fi
