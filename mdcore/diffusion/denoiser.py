@@ -16,7 +16,7 @@ import dataclasses
 import typing
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol, Self, runtime_checkable
 
-from mdcore.errors import MdError
+from mdcore.errors import MdError, reject_unknown
 
 if TYPE_CHECKING:
     import torch
@@ -46,13 +46,9 @@ class DenoiserConfig:
     def from_dict(cls, values: dict[str, Any]) -> Self:
         """A config from ``values`` (as :meth:`to_dict` wrote them); unknown keys are an
         error, missing ones take the field defaults, JSON lists become tuples again."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise MdError(
-                f"unknown {cls.__name__} field(s) {', '.join(unknown)}; "
-                f"known fields: {', '.join(sorted(known))}"
-            )
+        reject_unknown(
+            values, {f.name for f in dataclasses.fields(cls)}, f"{cls.__name__} field(s)"
+        )
         hints = typing.get_type_hints(cls)
         return cls(**{key: _restore(hints[key], value) for key, value in values.items()})
 

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from mdcore.diffusion.arrays import Array, coefficient
-from mdcore.errors import MdError
+from mdcore.errors import MdError, reject_unknown
 
 KINDS: tuple[str, ...] = ("linear", "cosine")
 #: offset s of the cosine schedule (Nichol & Dhariwal 2021), keeps beta_0 from vanishing
@@ -156,10 +156,5 @@ class NoiseSchedule:
                 f"a noise schedule is a mapping with keys {', '.join(known)}; "
                 f"got {type(d).__name__}"
             )
-        unknown = sorted(set(d) - set(known))
-        if unknown:
-            raise MdError(
-                f"unknown noise schedule keys: {', '.join(map(str, unknown))}; "
-                f"known keys are: {', '.join(known)}"
-            )
+        reject_unknown(d, known, "noise schedule key(s)")
         return cls(**d)

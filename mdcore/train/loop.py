@@ -28,7 +28,7 @@ from torch import nn
 
 import mdcore
 from mdcore.diffusion.schedule import NoiseSchedule
-from mdcore.errors import MdError
+from mdcore.errors import MdError, reject_unknown
 from mdcore.train import distributed
 from mdcore.train.checkpoint import (
     CONFIG,
@@ -113,13 +113,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> TrainConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise MdError(
-                f"unknown training option(s) {', '.join(unknown)}; "
-                f"known: {', '.join(sorted(known))}"
-            )
+        reject_unknown(values, {f.name for f in dataclasses.fields(cls)}, "training option(s)")
         return cls(**values)
 
 

@@ -269,7 +269,7 @@ def test_presets_override_fields_and_defaults_are_small():
 
 @pytest.mark.parametrize("config_class", CONFIGS)
 def test_unknown_keys_and_presets_are_errors_that_name_them(config_class):
-    with pytest.raises(MdError, match="bogus.*known fields: .*width"):
+    with pytest.raises(MdError, match="bogus.*known: .*width"):
         config_class.from_dict({"width": 8, "bogus": 1})
     with pytest.raises(MdError, match="widht"):
         config_class.preset("tiny", widht=8)

@@ -151,7 +151,7 @@ def test_to_dict_round_trips_through_json():
 
 
 def test_from_dict_names_unknown_keys():
-    with pytest.raises(MdError, match="unknown noise schedule keys: betas, steps"):
+    with pytest.raises(MdError, match=r"unknown noise schedule key\(s\) betas, steps"):
         NoiseSchedule.from_dict({"kind": "linear", "steps": 10, "betas": []})
     with pytest.raises(MdError, match="mapping"):
         NoiseSchedule.from_dict(["linear"])
