@@ -73,10 +73,7 @@ def command(
     ensure_folder(out)  # a file or an unwritable folder fails now, not after the first fit
     grid_name = registry.pick("grid", grid, device)
     tet_grid = registry.get("grid", grid_name)(resolution=int(res) if res.isdigit() else res)
-    config = fit_config(preset, init=init)
-    if iters is not None:
-        first = round(iters * config.iters_sdf / (config.iters_sdf + config.iters_offsets))
-        config = fit_config(preset, init=init, iters_sdf=first, iters_offsets=iters - first)
+    config = fit_config(preset, init=init, iters=iters)
     fitter = make_fitter(tet_grid, config, run_device, renderer=renderer, extractor=extractor)
     try:
         summary = _fit(sources, out, fitter, batch, take)

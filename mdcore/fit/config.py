@@ -46,10 +46,15 @@ PRESETS: dict[str, FitConfig] = {
 }
 
 
-def fit_config(preset: str = "default", **overrides) -> FitConfig:
+def fit_config(preset: str = "default", *, iters: int | None = None, **overrides) -> FitConfig:
+    """The preset with ``overrides`` (``None`` values ignored); ``iters`` sets the steps of
+    both passes together, split in the preset's proportion."""
     if preset not in PRESETS:
         raise MdError(f"unknown fit preset {preset!r}; known: {', '.join(PRESETS)}")
     config = replace(PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None})
     if config.init not in ("winding", "random"):
         raise MdError(f"unknown --init {config.init!r}; use winding or random")
+    if iters is not None:
+        first = round(iters * config.iters_sdf / (config.iters_sdf + config.iters_offsets))
+        config = replace(config, iters_sdf=first, iters_offsets=iters - first)
     return config

@@ -222,7 +222,8 @@ class Fitter:
 
     # optimisation ----------------------------------------------------------------------
 
-    def _extract(self, sdf: torch.Tensor, deform: torch.Tensor) -> list[Mesh]:
+    def extract(self, sdf: torch.Tensor, deform: torch.Tensor) -> list[Mesh]:
+        """The meshes of grid states ``sdf`` [B, V] and ``deform`` [B, V, 3]."""
         positions = self.grid.positions(deform, self.config.deform_scale)
         return self.extractor.extract(self.grid, sdf, positions)
 
@@ -248,7 +249,7 @@ class Fitter:
             pick = torch.randint(
                 c.view_bank, (len(targets), c.views), device=self.device, generator=generator
             )
-            meshes = self._extract(sdf, deform)
+            meshes = self.extract(sdf, deform)
             if all(m.num_faces == 0 for m in meshes):
                 break
             terms = self._losses(meshes, targets, cameras, rendered, pick, generator)
@@ -302,7 +303,7 @@ class Fitter:
 
     def chamfer_to(self, target: Target, sdf: torch.Tensor, deform: torch.Tensor) -> float:
         """Chamfer (squared distances, normalised units) from the extracted grid to the source."""
-        (mesh,) = self._extract(sdf[None], deform[None])
+        (mesh,) = self.extract(sdf[None], deform[None])
         if mesh.num_faces == 0:
             return math.inf
         generator = torch.Generator(device=self.device).manual_seed(self.config.seed + 1)

@@ -20,8 +20,16 @@ def sample_surface(
     :param faces: [F, 3] int64.
     :returns: [n, 3] points (zero rows for a mesh without faces).
     """
+    return sample_surface_faces(verts, faces, n, generator)[0]
+
+
+def sample_surface_faces(
+    verts: torch.Tensor, faces: torch.Tensor, n: int, generator: torch.Generator | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`sample_surface` with the face each point lies on: ``(points [n, 3], face [n])``
+    (face -1 for a mesh without faces)."""
     if faces.shape[0] == 0:
-        return verts.new_zeros(n, 3)
+        return verts.new_zeros(n, 3), torch.full((n,), -1, dtype=torch.int64)
     corners = verts[faces]  # [F, 3, 3]
     with torch.no_grad():
         areas = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
@@ -31,7 +39,7 @@ def sample_surface(
         flip = (u + v) > 1  # fold the unit square onto the triangle
         u, v = torch.where(flip, 1 - u, u), torch.where(flip, 1 - v, v)
     tri = corners[chosen]
-    return tri[:, 0] + u * (tri[:, 1] - tri[:, 0]) + v * (tri[:, 2] - tri[:, 0])
+    return tri[:, 0] + u * (tri[:, 1] - tri[:, 0]) + v * (tri[:, 2] - tri[:, 0]), chosen
 
 
 def sample_surfaces(

@@ -89,16 +89,41 @@ def test_bad_input_is_one_error_line(cli, tmp_path):
 
 def test_bench_fit_prints_a_row_per_setting(cli):
     result = invoke(
-        cli, "bench", "fit", "--res", "12", "16", "--n", "1", "--preset", "fast", "--device", "cpu"
+        cli,
+        "bench",
+        "fit",
+        "--res",
+        "12",
+        "16",
+        "--n",
+        "1",
+        "--preset",
+        "fast",
+        "--device",
+        "cpu",
+        "--iters",
+        "6",
+        "20",
+        "--points",
+        "3000",
     )
-    assert result.exit_code == 0
+    assert result.exit_code == 0, result.output
     header, *rows = result.stdout.strip().splitlines()
-    assert header.split()[:3] == ["grid", "batch", "device"]
-    assert [r.split()[0] for r in rows] == ["bcc-12", "bcc-16"]
+    assert header.split()[:4] == ["grid", "batch", "iters", "device"]
+    assert header.split()[-3:] == ["ratio", "NC", "F@1%"]
+    assert [(r.split()[0], r.split()[2]) for r in rows] == [
+        ("bcc-12", "3+3=6"),
+        ("bcc-12", "9+11=20"),
+        ("bcc-16", "3+3=6"),
+        ("bcc-16", "9+11=20"),
+    ]
     for row in rows:
-        seconds, rate, cd, cd0, ratio = map(float, row.split()[3:])
+        seconds, rate, cd, cd0, ratio, nc, f = map(float, row.split()[4:])
         assert seconds > 0 and rate == pytest.approx(1 / seconds, rel=0.01, abs=0.002)
         assert cd > 0 and ratio == pytest.approx(cd / cd0, rel=0.02)
+        assert 0.5 < nc <= 1 and 0 < f <= 1
+    # fitting longer on the finer grid gets closer to the source
+    assert float(rows[3].split()[6]) < float(rows[2].split()[6])
 
 
 def test_demo_writes_every_stage(cli, tmp_path):

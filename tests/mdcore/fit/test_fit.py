@@ -62,7 +62,7 @@ def test_second_pass_holds_sdf_at_plus_minus_one(fitted):
 
 def test_reported_chamfer_is_the_extracted_surface_against_the_source(fitted):
     f, target, result = fitted
-    (mesh,) = f._extract(result.sdf[None], result.deform[None])
+    (mesh,) = f.extract(result.sdf[None], result.deform[None])
     points = sample_surface(mesh.verts, mesh.faces, 4000, torch.Generator().manual_seed(5))
     assert float(chamfer(points, target.points[:4000])) == pytest.approx(result.chamfer, rel=0.3)
 
