@@ -16,7 +16,7 @@ class FitConfig:
     """
 
     init: str = "winding"  # "winding": signs from the source mesh; "random": the paper's
-    iters_sdf: int = 60  # pass 1: SDF values and offsets
+    iters_sdf: int = 60  # pass 1: SDF values (offsets too with offsets_in_pass1)
     iters_offsets: int = 100  # pass 2: offsets only, SDFs frozen to ±1
     lr_sdf: float = 0.05
     lr_deform: float = 0.03
@@ -28,7 +28,14 @@ class FitConfig:
     w_depth: float = 1.0
     w_mask: float = 1.0
     w_chamfer: float = 1.0
-    sdf_reg: tuple[float, float] = (0.2, 0.01)  # weight at the first and last step of pass 1
+    # The SDF edge regulariser's weight falls from sdf_reg[0] to sdf_reg[1] over the first
+    # sdf_reg_steps steps of pass 1 and stays at sdf_reg[1]: tied to the pass length, a long
+    # pass spent long at the high weight, which erodes thin parts (docs/fitting.md).
+    sdf_reg: tuple[float, float] = (0.2, 0.01)
+    sdf_reg_steps: int = 60
+    # Offsets optimised in pass 1 compensate wrong signs, which pass 2 then has to undo; off,
+    # the signs converge (a 4x longer pass 1 at R=16: 10x worse chamfer on, 1.1x off)
+    offsets_in_pass1: bool = False
     chamfer_points: int = 4096  # per shape and step
     eval_points: int = 20000  # for the reported chamfer
     deform_scale: float = DEFAULT_DEFORM_SCALE
@@ -40,7 +47,7 @@ class FitConfig:
 
 PRESETS: dict[str, FitConfig] = {
     "default": FitConfig(),
-    "fast": FitConfig(iters_sdf=30, iters_offsets=40, views=2, image_size=96),
+    "fast": FitConfig(iters_sdf=30, iters_offsets=40, views=2, image_size=96, sdf_reg_steps=30),
     # The paper's recipe: random SDF init, many more steps.
     "paper": FitConfig(init="random", iters_sdf=1000, iters_offsets=1000, image_size=256),
 }

@@ -239,7 +239,9 @@ class Fitter:
         on_step: Callable[[], None] | None,
     ) -> dict[str, float]:
         c = self.config
-        groups = [{"params": [deform], "lr": c.lr_deform}]
+        groups = []
+        if not optimise_sdf or c.offsets_in_pass1:
+            groups.append({"params": [deform], "lr": c.lr_deform})
         if optimise_sdf:
             groups.append({"params": [sdf], "lr": c.lr_sdf})
         optimiser = torch.optim.Adam(groups)
@@ -260,7 +262,7 @@ class Fitter:
             )
             if optimise_sdf:
                 w0, w1 = c.sdf_reg
-                weight = w0 + (w1 - w0) * step / max(1, iters - 1)
+                weight = w0 + (w1 - w0) * min(1.0, step / max(1, c.sdf_reg_steps - 1))
                 terms["sdf_reg"] = sdf_edge_regulariser(self.grid, sdf)
                 loss = loss + weight * terms["sdf_reg"]
             optimiser.zero_grad(set_to_none=True)
@@ -281,9 +283,10 @@ class Fitter:
         generator = torch.Generator(device=self.device).manual_seed(c.seed)
         sdf = initial_sdf(self.grid, targets, c).requires_grad_(True)
         deform = torch.zeros(len(targets), self.grid.num_verts, 3, device=self.device)
-        deform.requires_grad_(True)
+        deform.requires_grad_(c.offsets_in_pass1)
         bank = self._view_bank(targets, generator)
         losses = self._run_pass(sdf, deform, targets, c.iters_sdf, True, generator, bank, on_step)
+        deform.requires_grad_(True)
         with torch.no_grad():
             signs = torch.where(sdf > 0, 1.0, -1.0)
         losses = self._run_pass(

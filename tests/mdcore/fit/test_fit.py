@@ -160,3 +160,20 @@ def test_banded_inside_test_equals_the_full_winding_number(shape, monkeypatch):
     assert 0 < full.sum() < grid.num_verts
     if shape != "open box":
         assert sum(evaluated) < 0.6 * grid.num_verts  # the far field was decided by samples
+
+
+def test_fitting_four_times_longer_is_not_worse():
+    # Before the fix (offsets in pass 1, the regulariser's decay tied to the pass length)
+    # four times the steps gave a ten times worse chamfer on these chairs (docs/fitting.md).
+    from mdcore.fit.fitter import make_fitter
+    from mdcore.geometry.procedural import make_instance
+
+    grid = get("grid", "bcc")(resolution=16)
+    chairs = [Mesh.from_trimesh(make_instance("chair", 0, i)[0]) for i in (0, 1)]
+    chamfers = {}
+    for iters in (160, 640):
+        config = fit_config("default", iters=iters, eval_points=8000)
+        fit = make_fitter(grid, config, torch.device("cpu"), renderer="torch")
+        results = fit.fit([make_target(m, config, torch.device("cpu")) for m in chairs])
+        chamfers[iters] = sum(r.chamfer for r in results) / len(results)
+    assert chamfers[640] <= 1.1 * chamfers[160], chamfers
