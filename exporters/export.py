@@ -23,7 +23,7 @@ import torch
 from md_exporters.runtime import FORMAT_VERSION, onnxruntime_errors
 from mdcore import __version__
 from mdcore.atomic import atomic_write, atomic_write_text
-from mdcore.errors import MdError
+from mdcore.errors import MdError, one_line
 from mdcore.records.manifest import sha256_of
 
 #: max relative error of onnxruntime against the float32 torch network that an export
@@ -212,11 +212,7 @@ def check_parity(
             figures.append(Parity(batch, float(np.abs(got - expected).max()) / scale))
     except onnxruntime_errors() as exc:
         raise ExportError(
-            f"onnxruntime (CPU) cannot run the {dtype} export: {_first_line(exc)}; "
+            f"onnxruntime (CPU) cannot run the {dtype} export: {one_line(exc, 300)}; "
             + ("export fp32 (the default)" if dtype != "fp32" else "report this as a bug")
         ) from None
     return figures
-
-
-def _first_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split())[:300]

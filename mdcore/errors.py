@@ -20,3 +20,10 @@ def reject_unknown(values, known, what: str) -> None:
         raise MdError(
             f"unknown {what} {', '.join(map(str, unknown))}; known: {', '.join(sorted(known))}"
         )
+
+
+def one_line(exc: BaseException, limit: int = 200) -> str:
+    """``Type: message`` of a library's exception on one line, cut to ``limit`` characters,
+    for the MdError that names the file it came from."""
+    text = " ".join(str(exc).split()) or "no details"
+    return f"{type(exc).__name__}: {text[:limit]}"

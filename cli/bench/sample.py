@@ -17,8 +17,9 @@ from tqdm import tqdm
 from md_cli.bench.table import Measured, measured_table, sync
 from md_cli.options import ManyValues, component_option, device_option
 from mdcore import registry
+from mdcore.diffusion.denoiser import PRECISIONS
 from mdcore.diffusion.loop import generate
-from mdcore.diffusion.sampling import PRECISIONS, eps_predictor
+from mdcore.diffusion.sampling import eps_predictor
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.errors import MdError
 

@@ -19,9 +19,10 @@ import mdcore
 from md_cli.bench.table import median_ms, text_table
 from md_cli.options import ManyValues, component_option, device_option
 from mdcore import registry
+from mdcore.diffusion.denoiser import PRECISIONS
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.errors import MdError
-from mdcore.train.loop import PRECISIONS, TrainConfig, Trainer
+from mdcore.train.loop import TrainConfig, Trainer
 
 #: dense peak TFLOP/s by a fragment of ``torch.cuda.get_device_name()``, first match wins
 #: (NVIDIA datasheets; SXM parts unless named)

@@ -8,9 +8,10 @@ import click
 from tqdm import tqdm
 
 from md_cli.options import component_option, device_option
+from mdcore.diffusion.denoiser import PRECISIONS
 from mdcore.train import distributed
 from mdcore.train.data import GridDataset
-from mdcore.train.loop import PRECISIONS, TrainConfig, open_run
+from mdcore.train.loop import TrainConfig, open_run
 
 DEFAULTS = TrainConfig()
 

@@ -25,6 +25,15 @@ if TYPE_CHECKING:
     from mdcore.geometry.tetgrid import TetGrid
 
 
+#: what a denoiser runs in: float32, or bf16 autocast (md train and md sample alike)
+PRECISIONS = ("fp32", "bf16")
+
+
+def check_precision(precision: str) -> None:
+    if precision not in PRECISIONS:
+        raise MdError(f"precision {precision!r}: use one of {', '.join(PRECISIONS)}")
+
+
 @dataclasses.dataclass(frozen=True)
 class DenoiserConfig:
     """Base of the denoiser configs: subclasses declare fields (all with defaults) and

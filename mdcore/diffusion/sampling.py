@@ -15,14 +15,13 @@ from typing import Any
 import torch
 
 from mdcore import registry
+from mdcore.diffusion.denoiser import check_precision
 from mdcore.diffusion.generation import grids_to_meshes, sample_grids, seeded_noise
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.errors import MdError
 from mdcore.geometry.cleanup import CleanupConfig
 from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.tetgrid import TetGrid
-
-PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass(frozen=True)
@@ -46,8 +45,7 @@ class SampleConfig:
     extractor: str = "auto"
 
     def __post_init__(self) -> None:
-        if self.precision not in PRECISIONS:
-            raise MdError(f"precision {self.precision!r}: use one of {', '.join(PRECISIONS)}")
+        check_precision(self.precision)
         if self.batch < 1 or self.steps < 1:
             raise MdError("--batch and --steps must be at least 1")
 

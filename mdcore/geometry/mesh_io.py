@@ -13,7 +13,7 @@ import numpy as np
 import trimesh
 
 from mdcore.atomic import atomic_write_bytes, check_writable
-from mdcore.errors import MdError, MeshError
+from mdcore.errors import MdError, MeshError, one_line
 from mdcore.geometry.mesh import Mesh
 
 #: suffix -> trimesh file type, for reading
@@ -30,11 +30,6 @@ WRITE_FORMATS: dict[str, str] = {".obj": "obj", ".ply": "ply", ".glb": "glb"}
 
 #: longest side of a normalised mesh: it sits in [-0.45, 0.45]^3, inside the [-0.5, 0.5]^3 grid
 EXTENT = 0.9
-
-
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split()) or "no details"
-    return f"{type(exc).__name__}: {text[:200]}"
 
 
 def _scene_to_arrays(scene: trimesh.Scene) -> tuple[np.ndarray, np.ndarray]:
@@ -101,9 +96,7 @@ def load_trimesh(path: str | os.PathLike) -> trimesh.Trimesh:
     try:
         loaded = trimesh.load(str(path), file_type=file_type, process=False, **options)
     except Exception as exc:  # trimesh raises anything from IndexError to ModuleNotFoundError
-        raise MeshError(
-            f"{path}: corrupt or unparseable {suffix} file ({_one_line(exc)})"
-        ) from None
+        raise MeshError(f"{path}: corrupt or unparseable {suffix} file ({one_line(exc)})") from None
 
     if isinstance(loaded, trimesh.Trimesh):
         verts = np.asarray(loaded.vertices, dtype=np.float64)

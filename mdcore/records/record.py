@@ -13,7 +13,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save
 
 from mdcore.atomic import atomic_write_bytes
-from mdcore.errors import MdError
+from mdcore.errors import MdError, one_line
 from mdcore.records.manifest import FileDigest
 
 if TYPE_CHECKING:
@@ -135,7 +135,7 @@ def load_record(path: str | Path) -> GridRecord:
             _check_vertex_count(path, header["grid"], header["resolution"], num_verts)
             sdf, deform = f.get_tensor("sdf"), f.get_tensor("deform")
     except (SafetensorError, OSError, ValueError) as exc:
-        raise RecordError(f"{path}: not a readable grid record ({_one_line(exc)})") from None
+        raise RecordError(f"{path}: not a readable grid record ({one_line(exc)})") from None
     if sdf.dtype == torch.int8 and not bool((sdf.abs() == 1).all()):
         raise RecordError(f"{path}: corrupt grid record: an int8 sdf holds values other than ±1")
     sdf, deform = sdf.float(), deform.float()
@@ -143,10 +143,6 @@ def load_record(path: str | Path) -> GridRecord:
     if problem:
         raise RecordError(f"{path}: corrupt grid record: {problem}")
     return GridRecord(sdf=sdf, deform=deform, **header)
-
-
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split())[:200] or type(exc).__name__
 
 
 def _read_metadata(path: Path, meta: dict[str, str]) -> dict[str, Any]:

@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 import mdcore
+from mdcore.diffusion.denoiser import check_precision
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.errors import MdError, reject_unknown
 from mdcore.train import distributed
@@ -43,8 +44,6 @@ from mdcore.train.data import BatchOrder, GridDataset
 from mdcore.train.distributed import DistInfo
 from mdcore.train.ema import DEFAULT_DECAY, EMA
 from mdcore.train.logs import LogRow, MetricsLog
-
-PRECISIONS = ("fp32", "bf16")
 
 #: streams of :func:`derived_seed`, so that no two uses of one seed draw the same numbers
 _INIT, _DRAWS, _DROPOUT = 0, 1, 2
@@ -105,8 +104,7 @@ class TrainConfig:
             )
         if not 0 <= self.ema_decay < 1:
             raise MdError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
-        if self.precision not in PRECISIONS:
-            raise MdError(f"precision {self.precision!r}: use one of {', '.join(PRECISIONS)}")
+        check_precision(self.precision)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
