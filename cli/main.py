@@ -22,6 +22,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "md_cli.commands.sample",
     "md_cli.commands.export",
     "md_cli.commands.extract",
+    "md_cli.commands.eval",
     "md_cli.commands.render",
     "md_cli.commands.bench",
     "md_cli.commands.plugins",

@@ -1,0 +1,234 @@
+"""Generative metrics against direct references: numpy double loops, exact matchings, closed
+forms."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from mdcore.errors import MdError
+from mdcore.eval.generative import (
+    EMD_TOLERANCE,
+    JSD_RESOLUTION,
+    emd_approx,
+    emd_exact,
+    evaluate,
+    find_shapes,
+    jsd,
+    load_shapes,
+    mmd_cov,
+    normalise,
+    occupancy,
+    one_nna,
+    pairwise_chamfer,
+    pairwise_emd,
+)
+from mdcore.geometry.mesh_io import save_mesh
+
+
+def clouds(seed: int, n: int, points: int, dtype=torch.float64) -> torch.Tensor:
+    """[n, points, 3] random clouds, each its own anisotropic Gaussian: one distribution."""
+    g = torch.Generator().manual_seed(seed)
+    axes = 0.05 + 0.15 * torch.rand(n, 1, 3, generator=g, dtype=dtype)
+    return axes * torch.randn(n, points, 3, generator=g, dtype=dtype)
+
+
+def chamfer_reference(x: np.ndarray, y: np.ndarray) -> float:
+    d = ((x[:, None, :] - y[None, :, :]) ** 2).sum(-1)
+    return d.min(1).mean() + d.min(0).mean()
+
+
+def cd_metrics_reference(gen: np.ndarray, ref: np.ndarray) -> tuple[float, float, float]:
+    """MMD, COV and 1-NNA under CD, one pair and one shape at a time."""
+    union = list(ref) + list(gen)
+    is_ref = [True] * len(ref) + [False] * len(gen)
+    d = [[chamfer_reference(x, y) for y in union] for x in union]
+    nearest_gen = [min(d[r][len(ref) + s] for s in range(len(gen))) for r in range(len(ref))]
+    mmd = sum(nearest_gen) / len(ref)
+    covered = set()
+    for s in range(len(gen)):
+        row = [d[len(ref) + s][r] for r in range(len(ref))]
+        covered.add(row.index(min(row)))
+    correct = 0
+    for k in range(len(union)):
+        others = [j for j in range(len(union)) if j != k]
+        nearest = min(others, key=lambda j: d[k][j])
+        correct += is_ref[nearest] == is_ref[k]
+    return mmd, len(covered) / len(ref), correct / len(union)
+
+
+def test_normalise_centres_the_box_and_makes_its_longest_side_one():
+    g = torch.Generator().manual_seed(0)
+    points = torch.rand(3, 100, 3, generator=g) * torch.tensor([4.0, 1.0, 0.5]) + 7.0
+    out = normalise(points)
+    lo, hi = out.amin(1), out.amax(1)
+    assert torch.allclose((lo + hi) / 2, torch.zeros(3, 3), atol=1e-6)
+    assert torch.allclose((hi - lo).amax(1), torch.ones(3))
+    ratios = (hi - lo) / (points.amax(1) - points.amin(1))
+    assert torch.allclose(ratios, ratios[:, :1].expand(-1, 3))  # one scale on every axis
+    single = normalise(points[0])
+    assert torch.allclose(single, out[0])
+    with pytest.raises(MdError, match="coincide"):
+        normalise(torch.ones(5, 3))
+
+
+def test_pairwise_chamfer_equals_brute_force():
+    a, b = clouds(1, 4, 30), clouds(2, 3, 40)
+    expected = [[chamfer_reference(x, y) for y in b.numpy()] for x in a.numpy()]
+    block = 30 * 40 * 2  # two pairs a batch: the batching is exercised
+    assert np.allclose(pairwise_chamfer(a, b, block=block).numpy(), expected, rtol=1e-10)
+    itself = [[chamfer_reference(x, y) for y in a.numpy()] for x in a.numpy()]
+    assert np.allclose(pairwise_chamfer(a, block=block).numpy(), itself, rtol=1e-10, atol=0)
+
+
+def test_cd_metrics_equal_a_direct_computation():
+    gen, ref = clouds(3, 7, 32), clouds(4, 6, 32)
+    mmd, cov, nna = cd_metrics_reference(gen.numpy(), ref.numpy())
+    m_rs, m_rr, m_ss = pairwise_chamfer(ref, gen), pairwise_chamfer(ref), pairwise_chamfer(gen)
+    assert mmd_cov(m_rs) == pytest.approx((mmd, cov), rel=1e-10)
+    assert one_nna(m_rr, m_rs, m_ss) == pytest.approx(nna, rel=1e-10)
+    metrics = evaluate(gen, ref)
+    assert metrics.mmd_cd == pytest.approx(1e3 * mmd, rel=1e-10)
+    assert metrics.cov_cd == pytest.approx(1e2 * cov, rel=1e-10)
+    assert metrics.nna_cd == pytest.approx(1e2 * nna, rel=1e-10)
+    assert set(metrics.as_dict()) == {
+        "mmd_cd",
+        "mmd_emd",
+        "cov_cd",
+        "cov_emd",
+        "nna_cd",
+        "nna_emd",
+        "jsd",
+    }
+
+
+def test_approximate_emd_is_within_its_tolerance_of_the_exact_matching():
+    g = torch.Generator().manual_seed(5)
+    x = torch.rand(6, 256, 3, generator=g) - 0.5
+    y = torch.stack(
+        [
+            torch.rand(256, 3, generator=g) - 0.5,  # an unrelated cloud
+            x[1] + 0.01 * torch.randn(256, 3, generator=g),  # jittered
+            x[2] + torch.tensor([0.2, 0.0, -0.1]),  # shifted
+            x[3] * torch.tensor([1.3, 0.7, 1.0]),  # stretched
+            x[4] + 0.1 * torch.sin(6 * x[4]),  # bent
+            x[5][torch.randperm(256, generator=g)],  # the same points, reordered
+        ]
+    )
+    approx, exact = emd_approx(x, y).double(), emd_exact(x, y)
+    assert (exact[:5] > 0.005).all()
+    assert exact[5] == 0 and approx[5] < 1e-5
+    # the cost of a true bijection: never below the least one, and within the bound above it
+    assert (approx[:5] >= exact[:5] * (1 - 1e-5)).all()
+    assert (approx[:5] <= exact[:5] * (1 + EMD_TOLERANCE) + 1e-6).all()
+
+
+def test_pairwise_emd_methods_agree_and_fill_symmetric_matrices():
+    a, b = clouds(6, 3, 64, torch.float32), clouds(7, 2, 64, torch.float32)
+    approx, exact = pairwise_emd(a, b), pairwise_emd(a, b, method="exact")
+    assert torch.allclose(approx, exact, rtol=EMD_TOLERANCE, atol=1e-6)
+    itself = pairwise_emd(a)
+    assert torch.equal(itself, itself.T) and torch.equal(itself.diagonal(), torch.zeros(3))
+    with pytest.raises(MdError, match="same number of points"):
+        pairwise_emd(a, b[:, :32])
+
+
+def test_identical_sets_are_fully_covered_at_distance_zero():
+    x = clouds(8, 8, 64, torch.float32)
+    metrics = evaluate(x, x.clone())
+    assert metrics.mmd_cd == pytest.approx(0.0, abs=1e-6)
+    assert metrics.mmd_emd == pytest.approx(0.0, abs=1e-3)
+    assert metrics.cov_cd == metrics.cov_emd == 100.0
+    # each shape's nearest neighbour is its copy in the other set: a copied set scores 0%
+    assert metrics.nna_cd == metrics.nna_emd == 0.0
+    assert metrics.jsd == 0.0
+
+
+def test_two_draws_of_one_distribution_are_hard_to_tell_apart():
+    metrics = evaluate(clouds(9, 16, 64, torch.float32), clouds(10, 16, 64, torch.float32))
+    assert 30.0 < metrics.nna_cd < 70.0
+    assert 30.0 < metrics.nna_emd < 70.0
+
+
+def test_well_separated_sets_are_told_apart():
+    gen = clouds(11, 5, 64, torch.float32) * 0.3 + torch.tensor([0.3, 0.0, 0.0])
+    ref = clouds(12, 6, 64, torch.float32) * 0.3 - torch.tensor([0.3, 0.0, 0.0])
+    metrics = evaluate(gen, ref)
+    assert metrics.nna_cd == metrics.nna_emd == 100.0
+    assert metrics.jsd == pytest.approx(1e3 * math.log(2), rel=1e-9)
+
+
+def test_one_nna_scores_a_tie_as_its_expected_accuracy():
+    # shape 0 (a reference) is as near to the other reference as to the generated shape
+    m_rr = torch.tensor([[0.0, 1.0], [1.0, 0.0]])
+    m_rs = torch.tensor([[1.0], [5.0]])
+    m_ss = torch.tensor([[0.0]])
+    # shape 0: half right; shape 1: right (nearest is shape 0); shape 2: wrong (shape 0)
+    assert one_nna(m_rr, m_rs, m_ss) == pytest.approx((0.5 + 1 + 0) / 3)
+
+
+def test_jsd_of_a_set_with_itself_is_zero_and_of_disjoint_sets_ln_2():
+    x = torch.rand(4, 100, 3) - 0.5
+    assert jsd(x, x) == 0.0
+    left, right = x * torch.tensor([0.4, 1.0, 1.0]) - torch.tensor([0.3, 0.0, 0.0]), x * 0.4 + 0.3
+    assert jsd(left, right) == pytest.approx(math.log(2), rel=1e-12)
+
+
+def test_occupancy_counts_each_point_at_its_nearest_grid_point():
+    step = 1 / (JSD_RESOLUTION - 1)
+    points = torch.tensor([[[-0.5, -0.5, -0.5], [-0.5 + 0.9 * step, -0.5, -0.5], [0.7, 0.5, 0.5]]])
+    counts = occupancy(points)
+    assert counts.sum() == 3 and counts[0] == 1
+    assert counts[JSD_RESOLUTION**2] == 1  # x-major: one step along x
+    assert counts[-1] == 1  # outside the cube: counted at the border
+
+
+@pytest.fixture
+def shape_folder(tmp_path):
+    folder = tmp_path / "shapes"
+    save_mesh(trimesh.creation.box((4.0, 1.0, 2.0)), folder / "a_box.obj")
+    save_mesh(trimesh.creation.icosphere(2, radius=3.0), folder / "nested" / "b_ball.ply")
+    np.save(folder / "c_cloud.npy", np.random.default_rng(0).normal(size=(300, 3)) * 5 + 2)
+    (folder / "notes.txt").write_text("not a shape")
+    return folder
+
+
+def test_load_shapes_normalises_samples_and_subsamples(shape_folder):
+    paths = find_shapes(shape_folder)
+    assert [p.name for p in paths] == ["a_box.obj", "c_cloud.npy", "b_ball.ply"]
+    shapes = load_shapes(paths, 128, seed=3)
+    assert shapes.shape == (3, 128, 3) and shapes.dtype == torch.float32
+    assert shapes.abs().max() <= 0.5 + 1e-6
+    box = shapes[0]
+    assert (box.amax(0) - box.amin(0)).tolist() == pytest.approx([1.0, 0.25, 0.5], abs=0.05)
+    cloud = normalise(torch.as_tensor(np.load(paths[1]))).float()
+    rows = {tuple(p) for p in cloud.tolist()}
+    assert all(tuple(p) in rows for p in shapes[1].tolist())  # a subset of the cloud's points
+    assert len({tuple(p) for p in shapes[1].tolist()}) == 128  # drawn without replacement
+    assert torch.equal(load_shapes(paths, 128, seed=3), shapes)
+    assert not torch.equal(load_shapes(paths, 128, seed=4), shapes)
+    whole = load_shapes(paths[1:2], 300)[0]
+    assert torch.allclose(whole, cloud)  # exactly P points: the cloud as it is
+
+
+def test_shape_errors_name_the_file(tmp_path):
+    with pytest.raises(MdError, match="no shapes"):
+        find_shapes(tmp_path)
+    few = tmp_path / "few.npy"
+    np.save(few, np.random.default_rng(0).random((10, 3)))
+    with pytest.raises(MdError, match=r"few\.npy: 10 points, fewer than the 64"):
+        load_shapes([few], 64)
+    flat = tmp_path / "flat.npy"
+    np.save(flat, np.zeros((100, 2)))
+    with pytest.raises(MdError, match=r"flat\.npy: expected a point cloud of shape \[N, 3\]"):
+        load_shapes([flat], 64)
+    bad = tmp_path / "bad.obj"
+    bad.write_text("this is not a mesh\n")
+    with pytest.raises(MdError, match=r"bad\.obj"):
+        load_shapes([bad], 64)
+    points_only = tmp_path / "points.obj"
+    points_only.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
+    with pytest.raises(MdError, match=r"points\.obj: .*(no faces|zero faces|point cloud)"):
+        load_shapes([points_only], 64)
