@@ -72,7 +72,17 @@ def _check_family(family: str) -> None:
     show_default=True,
     help="Expected share of instances marked split=test in params.jsonl.",
 )
-def command(family: str, count: int, seed: int, out: Path, fmt: str, test_fraction: float) -> None:
+@click.option(
+    "--split",
+    "only",
+    type=click.Choice(("all", "train", "test")),
+    default="all",
+    show_default=True,
+    help="Write only the instances of this split (indices and files keep their numbers).",
+)
+def command(
+    family: str, count: int, seed: int, out: Path, fmt: str, test_fraction: float, only: str
+) -> None:
     """Write --n procedural meshes of one --family into --out, with params.jsonl.
 
     Files are <out>/<family>_<index:04d>.<format>, Y-up, normalised into [-0.45, 0.45]^3.
@@ -84,6 +94,7 @@ def command(family: str, count: int, seed: int, out: Path, fmt: str, test_fracti
     Example:
       md shapes --family chair --n 100 --seed 0 --out data/chairs
       md shapes --family mug --n 20 --format ply --test-fraction 0.2 --out data/mugs
+      md shapes --family chair --n 500 --split train --out data/chairs-train
     """
     from tqdm import tqdm
 
@@ -94,10 +105,12 @@ def command(family: str, count: int, seed: int, out: Path, fmt: str, test_fracti
     lines = []
     tests = 0
     for index in tqdm(range(count), desc=f"md shapes {family}", unit="shape", file=sys.stderr):
+        split = split_for(seed, index, test_fraction)
+        if only not in ("all", split):
+            continue
         mesh, params = make_instance(family, seed, index)
         name = f"{family}_{index:04d}.{fmt}"
         save_mesh(mesh, out / name)
-        split = split_for(seed, index, test_fraction)
         tests += split == "test"
         record = {
             "file": name,
@@ -113,8 +126,10 @@ def command(family: str, count: int, seed: int, out: Path, fmt: str, test_fracti
             raise MdError(
                 f"shape family {family!r} returned params that are not JSON: {exc}"
             ) from None
+    if not lines:
+        raise MdError(f"none of the {count} instances is in split {only!r}; raise --n")
     atomic_write_text(out / "params.jsonl", "\n".join(lines) + "\n")
     click.echo(
-        f"wrote {count} {family} meshes ({count - tests} train, {tests} test) and "
+        f"wrote {len(lines)} {family} meshes ({len(lines) - tests} train, {tests} test) and "
         f"params.jsonl to {out}"
     )

@@ -73,6 +73,32 @@ def test_a_longer_run_keeps_the_shorter_runs_meshes(md, tmp_path: Path) -> None:
     assert (other / "chair_0000.obj").read_bytes() != (short / "chair_0000.obj").read_bytes()
 
 
+def test_split_folders_partition_the_whole_set(md, tmp_path: Path) -> None:
+    args = ["--family", "mug", "--n", "30", "--test-fraction", "0.3"]
+    for split in ("all", "train", "test"):
+        assert md("shapes", *args, "--split", split, "--out", str(tmp_path / split)).exit_code == 0
+    whole = {r["file"]: r for r in _records(tmp_path / "all")}
+    parts = {split: _records(tmp_path / split) for split in ("train", "test")}
+    assert {r["split"] for r in parts["train"]} == {"train"}
+    assert {r["split"] for r in parts["test"]} == {"test"}
+    assert sorted(r["file"] for rs in parts.values() for r in rs) == sorted(whole)
+    for split, records in parts.items():
+        for record in records:
+            assert record == whole[record["file"]]
+            name = record["file"]
+            assert (tmp_path / split / name).read_bytes() == (tmp_path / "all" / name).read_bytes()
+
+
+def test_a_split_with_no_instances_is_one_error_line(md, tmp_path: Path) -> None:
+    args = ["--family", "mug", "--n", "3", "--test-fraction", "0", "--split", "test"]
+    result = md("shapes", *args, "--out", str(tmp_path / "none"))
+    assert result.exit_code == 1
+    assert result.output.strip().splitlines()[-1] == (
+        "Error: none of the 3 instances is in split 'test'; raise --n"
+    )
+    assert "Traceback" not in result.output
+
+
 def test_splits_are_a_fixed_rule_of_seed_and_index() -> None:
     assert [split_for(0, i, 0.0) for i in range(50)] == ["train"] * 50
     assert [split_for(0, i, 1.0) for i in range(50)] == ["test"] * 50
