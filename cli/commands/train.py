@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import click
@@ -20,12 +22,23 @@ def _default(name: str) -> str:
     return f"[default: {getattr(DEFAULTS, name)}; --resume: the run's own]"
 
 
+@contextmanager
+def _say_where_it_stopped(is_main: bool) -> Iterator[None]:
+    try:
+        yield
+    except KeyboardInterrupt as exc:
+        if exc.args and is_main:
+            click.echo(f"md train: {exc.args[0]}; --resume continues the run", err=True)
+        raise
+
+
 @click.command("train")
 @click.argument("data", type=click.Path(path_type=Path))
 @click.option("--out", "-o", required=True, type=click.Path(path_type=Path), help="Run folder.")
 @component_option("denoiser")
 @click.option(
-    "--preset", help="Denoiser preset (paper, small, tiny). [default: small; --resume: the run's]"
+    "--preset",
+    help="Denoiser preset (paper, small, compact, tiny). [default: small; --resume: the run's]",
 )
 @click.option(
     "--steps", type=click.IntRange(1), help=f"Steps of the whole run. {_default('steps')}"
@@ -64,6 +77,11 @@ def _default(name: str) -> str:
     "--shift",
     type=click.FloatRange(0),
     help=f"Half-width of the random offset shift per sample. {_default('shift')}",
+)
+@click.option(
+    "--ema-decay",
+    type=click.FloatRange(0, 1, max_open=True),
+    help=f"Long-run decay of the weight average; lower it for short runs. {_default('ema_decay')}",
 )
 @click.option("--tensorboard", is_flag=True, help="Also write TensorBoard events to RUN.")
 def command(data, out, denoiser, preset, resume, device, tensorboard, **options) -> None:
@@ -109,15 +127,18 @@ def command(data, out, denoiser, preset, resume, device, tensorboard, **options)
             if info.is_main:
                 click.echo(f"{out} is already at step {config.step}; pass a larger --steps")
             return
-        with tqdm(
-            total=steps,
-            initial=config.step,
-            unit="step",
-            desc="train",
-            dynamic_ncols=True,
-            mininterval=0.5,
-            disable=not info.is_main,
-        ) as bar:
+        with (
+            _say_where_it_stopped(info.is_main),
+            tqdm(
+                total=steps,
+                initial=config.step,
+                unit="step",
+                desc="train",
+                dynamic_ncols=True,
+                mininterval=0.5,
+                disable=not info.is_main,
+            ) as bar,
+        ):
             result = session.train(
                 on_step=lambda _done: bar.update(),
                 on_log=lambda row: bar.set_postfix(

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
@@ -446,19 +448,27 @@ class TrainSession:
     ) -> TrainResult:
         """Train to ``steps``, logging and checkpointing on the way.
 
+        A single-process run stopped by Ctrl-C or SIGTERM finishes the step it is in, writes
+        a checkpoint and then raises :class:`KeyboardInterrupt`, so ``--resume`` loses
+        nothing. (Under torchrun the processes could stop at different steps: there, only
+        the regular checkpoints count.)
+
         :param on_step: called with the steps done after every step.
         :param on_log: called with every metrics row (on the main process).
         """
         cfg = self.train_config
         self._began = time.perf_counter()
         window, last = _Window(self.config.step), float("nan")
+        stop = _StopRequest(enabled=self.info.world == 1)
         try:
             for step in range(self.config.step, cfg.steps):
-                window.losses.append(self.trainer.step(self._batch(step), step))
+                with stop.deferred():
+                    window.losses.append(self.trainer.step(self._batch(step), step))
                 done = step + 1
                 if on_step is not None:
                     on_step(done)
-                checkpoint = done % cfg.checkpoint_every == 0 or done == cfg.steps
+                checkpoint = stop.requested or done % cfg.checkpoint_every == 0
+                checkpoint = checkpoint or done == cfg.steps
                 if done % cfg.log_every == 0 or checkpoint:
                     row = self._log(window, done)
                     last = row.loss
@@ -467,10 +477,36 @@ class TrainSession:
                     if checkpoint:
                         self._checkpoint(done)
                     window = _Window(done)  # after the checkpoint: samples/s is training only
+                if stop.requested:
+                    raise KeyboardInterrupt(f"stopped after step {done}, checkpoint written")
         finally:
             if self.logs is not None:
                 self.logs.close()
         return TrainResult(step=self.config.step, loss=last, seconds=self._elapsed())
+
+
+class _StopRequest:
+    """SIGINT and SIGTERM, while a step runs, only note the request: a step cut off half-way
+    would leave weights, Adam's moments and the EMA out of step with each other."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled and threading.current_thread() is threading.main_thread()
+        self.requested = False
+
+    def _note(self, signum, frame) -> None:
+        self.requested = True
+
+    @contextmanager
+    def deferred(self) -> Iterator[None]:
+        if not self.enabled:
+            yield
+            return
+        previous = {sig: signal.signal(sig, self._note) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
 
 
 def open_run(

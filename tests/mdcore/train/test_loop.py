@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import signal
 import subprocess
 import sys
 
@@ -186,6 +187,31 @@ def test_resuming_an_interrupted_run_gives_the_uninterrupted_weights_bit_for_bit
     assert_same_files(whole, cut)
     assert [r.loss for r in read_metrics(cut)] == [r.loss for r in read_metrics(whole)]
     assert [r.step for r in read_metrics(cut)] == list(range(1, 8))
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_mid_step_finishes_the_step_and_checkpoints_it(data, tmp_path, signum):
+    options = {"steps": 6, "batch": 2, "checkpoint_every": 100, "log_every": 1}
+    whole = tmp_path / "whole"
+    train(data, whole, denoiser="gnn", preset="tiny", options=options)
+
+    cut = tmp_path / "cut"
+    session = open_run(data, cut, denoiser="gnn", preset="tiny", options=options)
+    real_step = session.trainer.step
+
+    def step_signalled_at_4(x0, step):
+        if step == 4:  # the fifth step: the signal lands before its update
+            signal.raise_signal(signum)
+        return real_step(x0, step)
+
+    session.trainer.step = step_signalled_at_4
+    with pytest.raises(KeyboardInterrupt, match="after step 5"):
+        session.train()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    resumed = open_run(data, cut, resume=True)
+    assert resumed.config.step == 5
+    resumed.train()
+    assert_same_files(whole, cut)
 
 
 def test_resume_continues_to_a_larger_step_count(data, tmp_path):
