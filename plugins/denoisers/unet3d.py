@@ -66,6 +66,8 @@ class UNet3DConfig(DenoiserConfig):
         ),
         # R=32 on a GPU, or a patient CPU: the field defaults
         "small": {},
+        # R=32 on a CPU: the bundled model (1.5M parameters, 6 MB in float32)
+        "compact": dict(width=16, channel_mult=(1, 2, 2, 2), num_res_blocks=2),
         # CPU tests at R=8..16
         "tiny": dict(
             width=8,
@@ -195,6 +197,11 @@ class UNet3D(nn.Module):
     #: ``auto`` ranks the U-Net (the paper's network) above the graph net
     priority = 20
     config_class = UNet3DConfig
+    #: run the lattice channels-last (NDHWC), the layout oneDNN's and cuDNN's 3-D
+    #: convolutions are fastest in (1.5x per call for ``compact`` at R=32 on a 2-core CPU;
+    #: docs/benchmarks.md has the GPU times). Weights and the [B, V, 4] interface are alike
+    #: either way.
+    channels_last = True
 
     def __init__(self, grid: TetGrid, config: UNet3DConfig | None = None) -> None:
         super().__init__()
@@ -238,8 +245,10 @@ class UNet3D(nn.Module):
     def _lattice_input(self, x: torch.Tensor) -> torch.Tensor:
         """[B, 5, P, P, P]: the values at their sites, zeros elsewhere, and the site mask."""
         mask = self.mask.expand(x.shape[0], -1, -1, -1, -1)
-        lattice = torch.cat([to_lattice(self.grid, x), mask], dim=1)
-        return F.pad(lattice, (0, self.pad) * 3)
+        lattice = F.pad(torch.cat([to_lattice(self.grid, x), mask], dim=1), (0, self.pad) * 3)
+        if self.channels_last:
+            return lattice.contiguous(memory_format=torch.channels_last_3d)
+        return lattice
 
     def _encode(self, h: torch.Tensor, emb: torch.Tensor) -> list[torch.Tensor]:
         """Every encoder activation the decoder reads, finest first; the last is the coarsest."""
