@@ -194,7 +194,9 @@ class Trainer:
         torch.backends.cudnn.benchmark = device.type == "cuda"
         runner = distributed.wrap(model, info, device)
         self.runner = torch.compile(runner) if config.compile else runner
-        self.optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+        # fused on CUDA: one kernel for every parameter's update, not a few per tensor list
+        fused = device.type == "cuda"
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, fused=fused)
         self.ema = EMA(model, config.ema_decay)
         self.generator = torch.Generator(device)
 
