@@ -57,6 +57,11 @@ def _fit_all(fitter, meshes, config: FitConfig, batch: int, device, bar, points:
 )
 @click.option("--family", default="chair", show_default=True)
 @click.option("--preset", type=click.Choice(sorted(PRESETS)), default="default", show_default=True)
+@click.option(
+    "--init",
+    type=click.Choice(["winding", "random"]),
+    help="SDF initialisation [default: the preset's]",
+)
 @click.option("--points", default=30_000, show_default=True, help="samples per surface for NC, F")
 @component_option("grid")
 @device_option
@@ -64,7 +69,7 @@ def _fit_all(fitter, meshes, config: FitConfig, batch: int, device, bar, points:
 @component_option("extractor")
 @click.option("--seed", default=0, show_default=True)
 def command(
-    res, count, batch, iters, family, preset, points, grid, device, renderer, extractor, seed
+    res, count, batch, iters, family, preset, init, points, grid, device, renderer, extractor, seed
 ) -> None:
     """Fit N procedural shapes per setting; print seconds per shape and the fit quality.
 
@@ -79,6 +84,7 @@ def command(
     Example:
       md bench fit --res 32 64 --n 8
       md bench fit --res 32 --n 3 --batch 3 --iters 80 160 320 640
+      md bench fit --res 16 --n 2 --batch 2 --init random --iters 160 640
       md bench fit --res 64 --n 32 --batch 1 16 --device cuda
     """
     grid_name = registry.pick("grid", grid, device)
@@ -94,7 +100,7 @@ def command(
                 [make_target(meshes[0], warm, device)]
             )
             for length in lengths:
-                config = fit_config(preset, iters=length)
+                config = fit_config(preset, iters=length, init=init)
                 fitter = make_fitter(tet_grid, config, device, renderer, extractor)
                 for b in batch:
                     seconds, cds, cd0s, quality = _fit_all(
