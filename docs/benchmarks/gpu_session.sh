@@ -4,14 +4,8 @@
 # benchmarks, and ends with the tables. trimesh, if missing, is taken from wheels in .whl/.
 # Usage: bash docs/benchmarks/gpu_session.sh [sections...]  (default: all; see below)
 set -uo pipefail
-export PYTHONUNBUFFERED=1
-python3 -c "import trimesh" 2>/dev/null || python3 -m pip install -q --no-index --no-deps \
-    --no-compile --target /tmp/site .whl/trimesh-*.whl
-python3 -m pip install -q --no-index --no-deps --no-build-isolation --no-compile \
-    --target /tmp/mdsite . || exit 1
-export PYTHONPATH=/tmp/mdsite:/tmp/site:${PYTHONPATH:-}
-md() { python3 -m md_cli.main "$@"; }
-sections=${*:-"tests peak train sample compile fit"}
+source docs/benchmarks/gpu_env.sh
+sections=${*:-"tests peak probe train sample compile fit"}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 has() { [[ " $sections " == *" $1 "* ]]; }
 if has tests; then
@@ -34,6 +28,9 @@ for _ in range(10):
 times.sort()
 print(f"bf16 matmul: {2 * 8192**3 / (times[5] * 1e-3) / 1e12:.0f} TFLOP/s")
 PY
+  fi
+  if has probe; then
+    python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda
   fi
   if has train; then
     echo "## train"
