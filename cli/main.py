@@ -20,6 +20,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "md_cli.commands.fit",
     "md_cli.commands.train",
     "md_cli.commands.sample",
+    "md_cli.commands.complete",
+    "md_cli.commands.interpolate",
     "md_cli.commands.export",
     "md_cli.commands.extract",
     "md_cli.commands.eval",

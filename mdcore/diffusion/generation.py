@@ -56,6 +56,9 @@ def sample_grids(
     x_T: Array,
     *,
     refine_noise: Array | None = None,
+    known: Array | None = None,
+    known_mask: Array | None = None,
+    free_last: int = 0,
     generator: Any = None,
     progress: Callable[[], Any] | None = None,
 ) -> Array:
@@ -65,16 +68,34 @@ def sample_grids(
     and regenerates the offsets while the rounded SDFs are held fixed by replacement, so the
     offsets agree with the final signs (the paper's refinement). ``generator`` feeds the
     stochastic steps and the replacement's forward noising.
+
+    ``known``, ``known_mask`` and ``free_last`` condition the first pass as
+    :func:`~mdcore.diffusion.loop.generate` takes them (shape completion); refinement then
+    holds the known entries too, at what the first pass left there.
     """
-    x = round_sdf(generate(predict_eps, sampler, x_T, generator=generator, progress=progress))
+    x = round_sdf(
+        generate(
+            predict_eps,
+            sampler,
+            x_T,
+            known=known,
+            known_mask=known_mask,
+            free_last=free_last,
+            generator=generator,
+            progress=progress,
+        )
+    )
     if refine_noise is None:
         return x
+    held = as_mask(SDF_CHANNEL, x)
+    if known_mask is not None:
+        held = held | as_mask(known_mask, x)
     return generate(
         predict_eps,
         sampler,
         refine_noise,
         known=x,
-        known_mask=as_mask(SDF_CHANNEL, x),
+        known_mask=held,
         generator=generator,
         progress=progress,
     )

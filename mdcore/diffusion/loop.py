@@ -62,6 +62,7 @@ def generate(
     vertex_mask: Array | None = None,
     known: Array | None = None,
     known_mask: Array | None = None,
+    free_last: int = 0,
     generator: Any = None,
     progress: Callable[[], Any] | None = None,
 ) -> Array:
@@ -80,6 +81,9 @@ def generate(
         first step the known entries become ``q_sample(known, t_0, x_T)``; after each step to
         label p they are replaced by ``q_sample(known, p, z)`` with a fresh draw z (made after
         the sampler's own draw), and after the last step they equal ``known`` exactly.
+    :param free_last: the last ``free_last`` steps replace nothing, so the known entries
+        move with the rest and settle into agreement with it (MeshDiffusion's completion
+        frees them for the last 50 of 1000 steps); 0 holds them to the end.
     :param generator: the RNG of every draw (``numpy.random.Generator`` or ``torch.Generator``);
         None uses the global one.
     :param progress: called with no arguments after every step (e.g. ``tqdm.update``).
@@ -91,6 +95,12 @@ def generate(
         )
     keep = _vertex_keep(vertex_mask, x_T)
     timesteps = sampler.timesteps.tolist()
+    if not 0 <= free_last <= len(timesteps):
+        raise MdError(
+            f"free_last is {free_last}, but the sampler has {len(timesteps)} steps; "
+            f"give 0 to {len(timesteps)}"
+        )
+    replaced = len(timesteps) - free_last
     x = x_T
     if known is not None:
         known = as_values(known, x_T)
@@ -98,10 +108,10 @@ def generate(
         x = where(known_mask, sampler.schedule.q_sample(known, timesteps[0], x_T), x)
     if keep is not None:
         x = where(keep, x, 0.0)
-    for t, prev in zip(timesteps, [*timesteps[1:], -1], strict=True):
+    for i, (t, prev) in enumerate(zip(timesteps, [*timesteps[1:], -1], strict=True)):
         eps = predict_eps(x, full_labels(t, x.shape[0], x))
         x = sampler.step(eps, t, x, generator=generator)
-        if known is not None:
+        if known is not None and i < replaced:
             x = where(known_mask, _noised_known(sampler.schedule, known, prev, generator), x)
         if keep is not None:
             x = where(keep, x, 0.0)
@@ -121,4 +131,7 @@ def slerp(a: Array, b: Array, w: float) -> Array:
     theta = math.acos(min(1.0, max(-1.0, float((a * b).sum()) / norms)))
     if theta < 1e-6:  # parallel: the arc is the line, and sin(theta) would divide by ~0
         return (1 - w) * a + w * b
-    return (math.sin((1 - w) * theta) * a + math.sin(w * theta) * b) / math.sin(theta)
+    # coefficients first: at w = 0 and 1 they are exactly 1 and 0, so the ends are a and b
+    # themselves, bit for bit (an interpolation's end frames are then the plain samples)
+    sin = math.sin(theta)
+    return (math.sin((1 - w) * theta) / sin) * a + (math.sin(w * theta) / sin) * b

@@ -12,6 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 
 from mdcore import registry
@@ -82,6 +83,88 @@ def eps_predictor(model: torch.nn.Module, precision: str) -> Callable:
     return predict
 
 
+@dataclass(frozen=True, eq=False)
+class Condition:
+    """What every sample of a run is conditioned on by replacement (shape completion).
+
+    :ivar known: [V, 4] grid state, read where ``mask`` holds.
+    :ivar mask: [V, 1] (whole vertices) or [V, 4] bool: the known entries.
+    :ivar free_last: the first pass's last steps leave the known entries free
+        (:func:`~mdcore.diffusion.loop.generate`); refinement holds what that pass left.
+    """
+
+    known: torch.Tensor
+    mask: torch.Tensor
+    free_last: int = 0
+
+    def arguments(self, batch: int, device: torch.device) -> dict[str, Any]:
+        """``sample_grids``' conditioning arguments for a batch of ``batch`` samples."""
+        return {
+            # one row per sample: the replacement's forward noising draws per row
+            "known": self.known.to(device).expand(batch, -1, -1),
+            "known_mask": self.mask.to(device)[None],
+            "free_last": self.free_last,
+        }
+
+
+class Pipeline:
+    """A trained network set up to turn noise into grid states and meshes: the sampler with
+    its steps, the eps predictor and the registered extractor."""
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        grid: TetGrid,
+        schedule: NoiseSchedule,
+        config: SampleConfig,
+        *,
+        deform_scale: float,
+        device: torch.device,
+    ) -> None:
+        self.grid = grid
+        self.config = config
+        self.deform_scale = deform_scale
+        self.device = device
+        self.sampler = make_sampler(config, schedule)
+        name = registry.pick("extractor", config.extractor, device)
+        self.extractor = registry.get("extractor", name)()
+        self.predict = eps_predictor(model, config.precision)
+
+    def run(
+        self,
+        x_T: np.ndarray,
+        x_R: np.ndarray,
+        seed: int,
+        *,
+        condition: Condition | None = None,
+        on_step: Callable[[], Any] | None = None,
+    ) -> tuple[torch.Tensor, list[Mesh]]:
+        """Grid states [B, V, 4] (on the CPU, SDFs ±1) and their meshes, from the noises
+        ``x_T`` and ``x_R`` [B, V, 4] (float32) of the two passes; ``seed`` seeds the
+        generator of every stochastic draw."""
+        generator = torch.Generator(self.device).manual_seed(seed)
+        x_T, x_R = (torch.from_numpy(a).to(self.device) for a in (x_T, x_R))
+        held = {} if condition is None else condition.arguments(len(x_T), self.device)
+        with torch.no_grad():
+            x = sample_grids(
+                self.predict,
+                self.sampler,
+                x_T,
+                refine_noise=x_R if self.config.refine else None,
+                generator=generator,
+                progress=on_step,
+                **held,
+            )
+            meshes = grids_to_meshes(
+                self.grid,
+                x,
+                self.extractor.extract,
+                deform_scale=self.deform_scale,
+                cleanup=self.config.cleanup,
+            )
+        return x.cpu(), [mesh.detach().to("cpu") for mesh in meshes]
+
+
 def sample(
     model: torch.nn.Module,
     grid: TetGrid,
@@ -91,33 +174,22 @@ def sample(
     *,
     deform_scale: float,
     device: torch.device,
+    condition: Condition | None = None,
     on_step: Callable[[], Any] | None = None,
 ) -> list[Sample]:
     """``n`` samples in batches of ``config.batch``; sample i starts from the noises of seed
     ``config.seed + i`` (:func:`~mdcore.diffusion.generation.seeded_noise`), and each batch's
-    stochastic draws come from a generator seeded by its first sample's seed."""
-    sampler = make_sampler(config, schedule)
-    extractor = registry.get("extractor", registry.pick("extractor", config.extractor, device))()
-    predict = eps_predictor(model, config.precision)
+    stochastic draws come from a generator seeded by its first sample's seed. A
+    ``condition`` holds the same known entries in every sample (shape completion)."""
+    pipeline = Pipeline(model, grid, schedule, config, deform_scale=deform_scale, device=device)
     samples: list[Sample] = []
     for start in range(0, n, config.batch):
         seeds = [config.seed + i for i in range(start, min(n, start + config.batch))]
         began = time.perf_counter()
-        generator = torch.Generator(device).manual_seed(seeds[0])
-        x_T, x_R = (torch.from_numpy(a).to(device) for a in seeded_noise(seeds, grid.num_verts))
-        with torch.no_grad():
-            x = sample_grids(
-                predict,
-                sampler,
-                x_T,
-                refine_noise=x_R if config.refine else None,
-                generator=generator,
-                progress=on_step,
-            )
-            meshes = grids_to_meshes(
-                grid, x, extractor.extract, deform_scale=deform_scale, cleanup=config.cleanup
-            )
+        x, meshes = pipeline.run(
+            *seeded_noise(seeds, grid.num_verts), seeds[0], condition=condition, on_step=on_step
+        )
         seconds = (time.perf_counter() - began) / len(seeds)
         for i, (seed, state, mesh) in enumerate(zip(seeds, x, meshes, strict=True)):
-            samples.append(Sample(start + i, seed, state.cpu(), mesh.detach().to("cpu"), seconds))
+            samples.append(Sample(start + i, seed, state, mesh, seconds))
     return samples

@@ -4,6 +4,9 @@ Two passes, as MeshDiffusion: (1) SDF values and offsets against rendered depth 
 silhouette and chamfer losses with the SDF edge regulariser; (2) SDFs frozen to their signs
 (±1), offsets only, same losses. Several shapes are optimised together (a batch) so that a
 GPU stays busy; every loss is a per-shape mean, so shapes do not interact.
+
+A target is a whole mesh (:func:`make_target`) or fixed views alone, such as one depth image
+(:mod:`mdcore.fit.one_view`): then only the image losses of those views apply.
 """
 
 from __future__ import annotations
@@ -26,14 +29,39 @@ from mdcore.geometry.surface_points import (
     winding_numbers,
 )
 from mdcore.geometry.tetgrid import TetGrid
+from mdcore.render.cameras import Cameras, random_cameras
+
+
+@dataclass(eq=False)
+class Views:
+    """Images a fit matches and their cameras; leading dims [B, K] (shape, view) for a
+    batch, [K] for one target.
+
+    :ivar cameras: [B, K].
+    :ivar depth: [B, K, L, H, W] view depth, ``BACKGROUND_DEPTH`` where nothing is seen.
+    :ivar mask: [B, K, L, H, W] coverage in [0, 1].
+    """
+
+    cameras: Cameras
+    depth: torch.Tensor
+    mask: torch.Tensor
 
 
 @dataclass(eq=False)
 class Target:
-    """A normalised source mesh on the fitting device, with its reference point samples."""
+    """What one shape is fitted to, on the fitting device.
 
-    mesh: Mesh
-    points: torch.Tensor  # [P, 3] pool of surface samples for chamfer
+    :ivar mesh: the normalised source mesh (None for a target of views alone).
+    :ivar points: [P, 3] pool of its surface samples for chamfer; None: no chamfer term.
+    :ivar views: fixed views to match (cameras [K], depth and mask [K, L, H, W]); None: a
+        bank of random views rendered from ``mesh``.
+    :ivar sdf: [V] starting SDF values; None: from the config's ``init``.
+    """
+
+    mesh: Mesh | None
+    points: torch.Tensor | None
+    views: Views | None = None
+    sdf: torch.Tensor | None = None
 
 
 @dataclass(eq=False)
@@ -61,6 +89,8 @@ def initial_sdf(grid: TetGrid, targets: Sequence[Target], config: FitConfig) -> 
     and the magnitude from the distance to its surface, so the first extraction already lies
     close to the shape; ``random``: small uniform noise, as the paper.
     """
+    if targets[0].sdf is not None:
+        return torch.stack([target.sdf for target in targets])
     device = targets[0].points.device
     if config.init == "random":
         generator = torch.Generator(device=device).manual_seed(config.seed)
@@ -182,9 +212,17 @@ class Fitter:
 
     # rendering -------------------------------------------------------------------------
 
-    def _view_bank(self, targets: Sequence[Target], generator: torch.Generator):
-        from mdcore.render.cameras import random_cameras
-
+    def _view_bank(self, targets: Sequence[Target], generator: torch.Generator) -> Views:
+        if targets[0].views is not None:
+            views = [target.views for target in targets]
+            cameras = Cameras(
+                torch.stack([v.cameras.view for v in views]),
+                torch.stack([v.cameras.fov for v in views]),
+                views[0].cameras.near,
+                views[0].cameras.far,
+            )
+            depth = torch.stack([v.depth for v in views])
+            return Views(cameras, depth, torch.stack([v.mask for v in views]))
         c = self.config
         cameras = random_cameras(
             len(targets) * c.view_bank,
@@ -195,14 +233,15 @@ class Fitter:
         ).reshape(len(targets), c.view_bank)
         with torch.no_grad():
             bank = self.renderer.render([t.mesh for t in targets], cameras, c.image_size, layers=2)
-        return cameras, bank
+        return Views(cameras, bank.depth, bank.mask)
 
-    def _losses(self, meshes, targets, cameras, bank, pick, generator) -> dict[str, torch.Tensor]:
+    def _losses(self, meshes, targets, bank: Views, pick, generator) -> dict[str, torch.Tensor]:
         """Per-shape losses summed over the batch (so each shape sees its own gradient)."""
         c = self.config
         batch = torch.arange(len(targets), device=self.device)[:, None]
-        views = cameras[batch, pick]
-        out = self.renderer.render(meshes, views, c.image_size, layers=2)
+        views = bank.cameras[batch, pick]
+        layers, height, width = bank.depth.shape[2:]
+        out = self.renderer.render(meshes, views, (height, width), layers=layers)
         mask_t = bank.mask[batch, pick]
         depth_t = bank.depth[batch, pick]
         hit_both = (mask_t > 0.5) & (out.tri_id >= 0)
@@ -210,6 +249,8 @@ class Fitter:
         depth_err = (out.depth - depth_t).abs() / scale * hit_both
         depth = (depth_err.flatten(1).sum(1) / hit_both.flatten(1).sum(1).clamp_min(1)).sum()
         mask = (out.mask[:, :, 0] - mask_t[:, :, 0]).square().flatten(1).mean(1).sum()
+        if targets[0].points is None:
+            return {"depth": depth, "mask": mask}
         has_surface = torch.tensor([m.num_faces > 0 for m in meshes], device=self.device)
         ours = sample_surfaces(meshes, c.chamfer_points, generator)
         pool = torch.stack([t.points for t in targets])  # [B, P, 3]
@@ -245,21 +286,18 @@ class Fitter:
         if optimise_sdf:
             groups.append({"params": [sdf], "lr": c.lr_sdf})
         optimiser = torch.optim.Adam(groups)
-        cameras, rendered = bank
+        weights = {"depth": c.w_depth, "mask": c.w_mask, "chamfer": c.w_chamfer}
+        banked = bank.depth.shape[1]
         terms: dict[str, torch.Tensor] = {}
         for step in range(iters):
             pick = torch.randint(
-                c.view_bank, (len(targets), c.views), device=self.device, generator=generator
+                banked, (len(targets), c.views), device=self.device, generator=generator
             )
             meshes = self.extract(sdf, deform)
             if all(m.num_faces == 0 for m in meshes):
                 break
-            terms = self._losses(meshes, targets, cameras, rendered, pick, generator)
-            loss = (
-                c.w_depth * terms["depth"]
-                + c.w_mask * terms["mask"]
-                + c.w_chamfer * terms["chamfer"]
-            )
+            terms = self._losses(meshes, targets, bank, pick, generator)
+            loss = sum(weights[name] * term for name, term in terms.items())
             if optimise_sdf:
                 w0, w1 = c.sdf_reg
                 weight = w0 + (w1 - w0) * min(1.0, step / max(1, c.sdf_reg_steps - 1))
@@ -280,6 +318,8 @@ class Fitter:
     ) -> list[FitResult]:
         """Fit each target; ``on_step`` is called after every optimisation step."""
         c = self.config
+        if len({target.views is None for target in targets}) > 1:
+            raise MdError("a batch mixes mesh targets and view targets; fit them apart")
         generator = torch.Generator(device=self.device).manual_seed(c.seed)
         sdf = initial_sdf(self.grid, targets, c).requires_grad_(True)
         deform = torch.zeros(len(targets), self.grid.num_verts, 3, device=self.device)
@@ -300,6 +340,8 @@ class Fitter:
             ]
 
     def _result(self, sdf, deform, target: Target, losses) -> FitResult:
+        if target.points is None:  # views alone: no surface to measure against
+            return FitResult(sdf.cpu(), deform.cpu(), math.nan, math.nan, losses)
         fitted = self.chamfer_to(target, sdf, deform)
         unfitted = self.chamfer_to(target, sdf, torch.zeros_like(deform))
         return FitResult(sdf.cpu(), deform.cpu(), fitted, unfitted, losses)

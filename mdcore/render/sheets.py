@@ -13,7 +13,7 @@ import torch
 from mdcore.errors import MdError
 from mdcore.geometry.mesh import Mesh
 from mdcore.render.backend import make_renderer
-from mdcore.render.cameras import DEFAULT_FOV_DEG, orbit_cameras
+from mdcore.render.cameras import DEFAULT_FOV_DEG, Cameras, Size, image_size, orbit_cameras
 from mdcore.render.png import write_png
 from mdcore.render.shade import shade
 
@@ -65,9 +65,27 @@ def shaded_views(
     cameras = orbit_cameras(views, elevation_deg=elevation_deg, radius=distance, device=device)
     cameras.near = min(cameras.near, 0.05 * distance)
     cameras.far = max(cameras.far, 4.0 * distance)
-    out = make_renderer(renderer, device).render(
-        Mesh(verts, mesh.faces.to(device)), cameras, size, layers=1
+    return shaded_render(
+        Mesh(verts, mesh.faces.to(device)), cameras, size, renderer=renderer, device=device
     )
+
+
+def shaded_render(
+    mesh: Mesh,
+    cameras: Cameras,
+    size: Size,
+    *,
+    renderer: str = "auto",
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
+    """[K, H, W, 3] views of ``mesh`` from ``cameras`` [K], shaded under the preview lights
+    (white where nothing is seen, all white for an empty mesh)."""
+    height, width = image_size(size)
+    if mesh.is_empty:
+        return torch.ones(len(cameras), height, width, 3)
+    device = torch.device(device) if device is not None else mesh.verts.device
+    cameras = cameras.to(device)
+    out = make_renderer(renderer, device).render(mesh.to(device), cameras, size, layers=1)
     camera_lights = torch.tensor(PREVIEW_LIGHTS, device=device)
     lights = camera_lights @ cameras.rotation  # camera -> world, [K, M, 3]
     rgb = shade(out.normal[0, :, 0], out.mask[0, :, 0], lights=lights, forward=cameras.forward)

@@ -77,6 +77,47 @@ def test_known_entries_sit_at_the_noise_level_of_each_step(name):
     assert not np.allclose(x_0[~where_known], known[~where_known])
 
 
+@pytest.mark.parametrize("name", ["ddim", "ddpm"])
+def test_free_last_stops_the_replacement_for_exactly_the_last_steps(name):
+    data = np.random.default_rng(6)
+    x_T, known = data.standard_normal((B, V, C)), data.uniform(-1, 1, (B, V, C))
+    known_mask = data.random((1, V, C)) < 0.5
+    where_known = np.broadcast_to(known_mask, (B, V, C))
+    runs = {}
+    for free in (0, 3):
+        model = RecordingModel()
+        x_0 = generate(
+            model,
+            samplers(8)[name],
+            x_T,
+            known=known,
+            known_mask=known_mask,
+            free_last=free,
+            generator=np.random.default_rng(7),
+        )
+        runs[free] = (model.inputs, x_0)
+    (held, held_x0), (freed, freed_x0) = runs[0], runs[3]
+    # the input of step 5 (of 8) is the last one replacement made; the three after are free
+    for i in range(6):
+        np.testing.assert_array_equal(held[i][0], freed[i][0])
+    for i in (6, 7):
+        assert not np.allclose(held[i][0][where_known], freed[i][0][where_known])
+    np.testing.assert_array_equal(held_x0[where_known], known[where_known])
+    assert not np.allclose(freed_x0[where_known], known[where_known])
+
+
+def test_free_last_beyond_the_steps_says_so():
+    with pytest.raises(MdError, match="sampler has 5 steps; give 0 to 5"):
+        generate(
+            RecordingModel(),
+            samplers(5)["ddim"],
+            np.ones((B, V, C)),
+            known=np.zeros((B, V, C)),
+            known_mask=np.ones((1, V, 1), bool),
+            free_last=6,
+        )
+
+
 def test_vertex_mask_keeps_padding_at_zero():
     sampler = samplers(10)["ddpm"]
     vertex_mask = np.array([1, 0, 1, 1, 0, 1, 1], bool)
@@ -152,3 +193,11 @@ def test_slerp_follows_the_arc_between_its_ends():
     half = slerp(torch.from_numpy(a), torch.from_numpy(b), 0.5)
     np.testing.assert_allclose(half.numpy(), np.sqrt(0.5) * (a + b), atol=1e-15)
     np.testing.assert_allclose(slerp(a, 3 * a, 0.5), 2 * a)
+
+
+def test_slerp_ends_are_its_inputs_bit_for_bit():
+    # interpolation frames at w = 0 and 1 must be the plain samples of their seeds
+    a, b = np.random.default_rng(8).standard_normal((2, 300, 4)).astype(np.float32)
+    assert np.array_equal(slerp(a, b, 0.0), a) and np.array_equal(slerp(a, b, 1.0), b)
+    ta, tb = torch.from_numpy(a), torch.from_numpy(b)
+    assert torch.equal(slerp(ta, tb, 0.0), ta) and torch.equal(slerp(ta, tb, 1.0), tb)

@@ -1,0 +1,134 @@
+"""md complete: files out, held entries, scores against the mesh, the camera.json round trip
+and one-line errors."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from click.testing import CliRunner
+
+from md_cli.main import build_cli
+from mdcore.fit.one_view import ViewCamera
+from mdcore.records.record import load_record
+
+FAST = ("--n", "2", "--steps", "3", "--fit-preset", "fast", "--device", "cpu")
+
+
+@pytest.fixture(scope="module")
+def cli():
+    return build_cli()
+
+
+@pytest.fixture(scope="module")
+def box_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("box") / "box.obj"
+    trimesh.creation.box([0.5, 0.3, 0.4]).export(path)
+    return path
+
+
+def complete(cli, run, out, *args, code: int = 0):
+    result = CliRunner().invoke(cli, ["complete", str(run), "--out", str(out), *args])
+    assert result.exit_code == code, result.output
+    return result
+
+
+def state(path) -> torch.Tensor:
+    record = load_record(path)
+    return torch.cat([record.sdf[:, None], record.deform], 1)
+
+
+@pytest.fixture(scope="module")
+def from_mesh(cli, tiny_unet_run, box_file, tmp_path_factory):
+    out = tmp_path_factory.mktemp("complete-mesh")
+    args = ("--mesh", str(box_file), "--view", "2", "--size", "48", "--eval-points", "2000")
+    result = complete(cli, tiny_unet_run, out, *args, *FAST)
+    return out, result.output
+
+
+def test_complete_writes_the_fit_the_completions_and_their_scores(from_mesh):
+    out, output = from_mesh
+    lines = [json.loads(line) for line in (out / "complete.jsonl").read_text().splitlines()]
+    assert [line["name"] for line in lines] == ["one_view", "complete_0000", "complete_0001"]
+    assert [line.get("seed") for line in lines] == [None, 0, 1]
+    fit = lines[0]
+    assert 0 < fit["known_vertices"] < fit["vertices"]
+    for line in lines:
+        assert math.isfinite(line["chamfer"]) and 0 < line["chamfer"] < 0.5
+        assert 0 <= line["f_score"] <= 1 and line["faces"] > 0
+        assert len(trimesh.load(out / line["mesh"], process=False).faces) == line["faces"]
+    assert f"{fit['known_vertices']} of {fit['vertices']} vertices known" in output
+    assert f"one-view fit {fit['chamfer']:.3e}" in output
+    assert (out / "complete.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    camera = ViewCamera.load(out / "camera.json")
+    assert camera == ViewCamera.orbit(2, size=48)
+    assert np.load(out / "depth.npy").shape == (48, 48)
+
+
+def test_known_entries_equal_the_fit_and_seeds_change_only_the_rest(from_mesh):
+    out, _ = from_mesh
+    known = torch.from_numpy(np.load(out / "known.npy"))[:, None].expand(-1, 4)
+    fit = state(out / "one_view.safetensors")
+    first, second = (
+        state(out / "complete_0000.safetensors"),
+        state(out / "complete_0001.safetensors"),
+    )
+    for x in (first, second):
+        assert torch.equal(x[known], fit[known])
+    changed = first != second
+    assert changed.any() and not changed[known].any()
+
+
+def test_the_written_view_gives_the_same_completion(cli, tiny_unet_run, from_mesh, tmp_path):
+    out, _ = from_mesh
+    args = ("--depth", str(out / "depth.npy"), "--camera", str(out / "camera.json"))
+    complete(cli, tiny_unet_run, tmp_path, *args, *FAST)
+    assert np.array_equal(np.load(tmp_path / "known.npy"), np.load(out / "known.npy"))
+    for name in ("one_view", "complete_0000", "complete_0001"):
+        assert torch.equal(
+            state(tmp_path / f"{name}.safetensors"), state(out / f"{name}.safetensors")
+        )
+    line = json.loads((tmp_path / "complete.jsonl").read_text().splitlines()[0])
+    assert "chamfer" not in line  # no mesh: nothing to score against
+
+
+def one_line_error(result, *parts: str) -> None:
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert result.output.count("Error:") == 1
+    for part in parts:
+        assert part in result.output, result.output
+
+
+def test_a_depth_of_the_wrong_size_or_a_camera_missing_fields_is_one_line(
+    cli, tiny_unet_run, tmp_path
+):
+    camera = ViewCamera.orbit(0, size=32)
+    (tmp_path / "camera.json").write_text(camera.to_json())
+    np.save(tmp_path / "depth.npy", np.full((30, 32), 2.0, np.float32))
+    given = ("--depth", str(tmp_path / "depth.npy"), "--camera", str(tmp_path / "camera.json"))
+    result = complete(cli, tiny_unet_run, tmp_path / "o", *given, *FAST, code=1)
+    one_line_error(result, "[30, 32] (height, width)", "says size [32, 32]")
+
+    values = json.loads(camera.to_json())
+    del values["fov_deg"], values["size"]
+    (tmp_path / "camera.json").write_text(json.dumps(values))
+    result = complete(cli, tiny_unet_run, tmp_path / "o", *given, *FAST, code=1)
+    one_line_error(result, "missing fov_deg, size", "docs/generation.md")
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ((), "give the view as --mesh FILE"),
+        (("--depth", "d.npy"), "--depth needs --camera"),
+        (("--depth", "d.npy", "--camera", "c.json", "--view", "1"), "--view and --size go with"),
+        (("--mesh", "m.obj", "--steps", "4", "--free-last", "4"), "--free-last 4 frees every"),
+    ],
+)
+def test_bad_arguments_are_one_line(cli, tmp_path, args, message):
+    result = CliRunner().invoke(cli, ["complete", str(tmp_path), "--out", str(tmp_path), *args])
+    one_line_error(result, message)

@@ -1,0 +1,86 @@
+"""md interpolate: frames, strip and log out; the end frames are md sample's shapes."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+from md_cli.main import build_cli
+from mdcore.records.record import load_record
+
+
+@pytest.fixture(scope="module")
+def cli():
+    return build_cli()
+
+
+def invoke(cli, *args: str, code: int = 0):
+    result = CliRunner().invoke(cli, [*args, "--device", "cpu"])
+    assert result.exit_code == code, result.output
+    return result
+
+
+def state(path) -> torch.Tensor:
+    record = load_record(path)
+    return torch.cat([record.sdf[:, None], record.deform], 1)
+
+
+def test_interpolate_ends_at_the_md_sample_shapes_of_the_seeds(cli, tiny_unet_run, tmp_path):
+    out = tmp_path / "lerp"
+    run = str(tiny_unet_run)
+    result = invoke(
+        cli,
+        "interpolate",
+        run,
+        "--seeds",
+        "2",
+        "6",
+        "--frames",
+        "4",
+        "--steps",
+        "3",
+        "-o",
+        str(out),
+    )
+    assert "4 frames (0 empty) between seeds 2 and 6" in result.output
+    lines = [json.loads(line) for line in (out / "interpolate.jsonl").read_text().splitlines()]
+    assert [line["frame"] for line in lines] == [0, 1, 2, 3]
+    assert [round(line["weight"], 6) for line in lines] == [0.0, 0.333333, 0.666667, 1.0]
+    assert all(line["seeds"] == [2, 6] and line["faces"] > 0 for line in lines)
+    assert (out / "strip.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for seed, frame in ((2, 0), (6, 3)):
+        plain = tmp_path / f"seed-{seed}"
+        invoke(
+            cli,
+            "sample",
+            run,
+            "--seed",
+            str(seed),
+            "--n",
+            "1",
+            "--steps",
+            "3",
+            "-o",
+            str(plain),
+            "--no-preview",
+        )
+        assert torch.equal(
+            state(out / f"frame_{frame:04d}.safetensors"), state(plain / "sample_0000.safetensors")
+        )
+        assert (out / f"frame_{frame:04d}.obj").read_bytes() == (
+            plain / "sample_0000.obj"
+        ).read_bytes()
+    assert not torch.equal(
+        state(out / "frame_0001.safetensors"), state(out / "frame_0000.safetensors")
+    )
+
+
+def test_the_same_seed_twice_is_one_line(cli, tmp_path):
+    result = invoke(
+        cli, "interpolate", str(tmp_path), "--seeds", "4", "4", "-o", str(tmp_path / "o"), code=1
+    )
+    assert "--seeds 4 4: give two different seeds" in result.output
+    assert "Traceback" not in result.output
