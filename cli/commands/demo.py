@@ -1,64 +1,172 @@
-"""``md demo``: the pipeline end to end on a few procedural shapes, on this machine."""
+"""``md demo``: procedural chairs fitted to grids in seconds, or the whole pipeline from
+scratch (shapes, fit, train, sample, eval).
+
+Both are scripts of md's own verbs, run as the command line runs them, so what the demo
+prints is what a user of those verbs sees.
+"""
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import click
 
 from md_cli.options import device_option
-from md_cli.progress import shape_bar
-from mdcore import registry
-from mdcore.fit.config import fit_config
-from mdcore.fit.dataset import find_sources, fit_dataset, write_fit_preview
-from mdcore.fit.fitter import make_fitter
-from mdcore.geometry.cleanup import CleanupConfig
-from mdcore.geometry.mesh_io import save_mesh
-from mdcore.geometry.procedural import make_instance
-from mdcore.records.record import load_record, record_to_mesh
+
+#: --from-scratch holds out this share of its shapes as the test split
+SCRATCH_TEST_FRACTION = 0.25
+
+
+def _md(verb: str, *args: object, **options: object) -> None:
+    """``md VERB ARGS... --OPTION VALUE...`` as the command line runs it (output, progress
+    bars and errors alike); an option ``train_steps=5`` is passed as ``--train-steps 5``."""
+    flags = [w for k, v in options.items() for w in (f"--{k.replace('_', '-')}", str(v))]
+    root = click.get_current_context().find_root().command
+    root.main([verb, *map(str, args), *flags], prog_name="md", standalone_mode=False)
 
 
 @click.command("demo")
 @click.option("--out", "-o", default="demo-out", show_default=True, type=click.Path(path_type=Path))
-@click.option("--family", default="chair", show_default=True)
-@click.option("--n", "count", default=4, show_default=True, type=click.IntRange(1))
-@click.option("--res", default=32, show_default=True, type=int)
+@click.option(
+    "--n", "count", default=4, show_default=True, type=click.IntRange(1), help="Shapes shown."
+)
+@click.option(
+    "--steps",
+    default=30,
+    show_default=True,
+    type=click.IntRange(1),
+    help="--from-scratch: DDIM steps (refinement runs as many again).",
+)
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(0))
+@click.option(
+    "--from-scratch",
+    is_flag=True,
+    help="Make shapes, fit, train, sample and evaluate, all small (about 15 min on 2 cores).",
+)
+@click.option("--family", default="chair", show_default=True, help="--from-scratch: shapes.")
+@click.option(
+    "--shapes",
+    default=40,
+    show_default=True,
+    type=click.IntRange(2),
+    help="--from-scratch: procedural shapes, a quarter held out.",
+)
+@click.option("--res", default=16, show_default=True, type=int, help="--from-scratch: grid size R.")
+@click.option(
+    "--train-steps",
+    default=800,
+    show_default=True,
+    type=click.IntRange(1),
+    help="--from-scratch: training steps.",
+)
 @device_option
-def command(out: Path, family: str, count: int, res: int, device) -> None:
-    """Make N procedural shapes, fit a tet grid to each, extract and preview them.
+def command(
+    out: Path,
+    count: int,
+    steps: int,
+    seed: int,
+    from_scratch: bool,
+    family: str,
+    shapes: int,
+    res: int,
+    train_steps: int,
+    device,
+) -> None:
+    """Make N procedural chairs (OUT/shapes), fit a tet grid to each at R=32 (OUT/grids,
+    with OUT/grids/preview.png: each source above its fitted grid's mesh) and extract the
+    grids' meshes (OUT/meshes).
 
-    Writes OUT/shapes (source meshes), OUT/grids (records + manifest), OUT/meshes (extracted,
-    cleaned meshes) and OUT/preview.png (each source above its fitted grid's mesh).
+    With --from-scratch, run every stage small instead: procedural shapes (OUT/shapes, a
+    quarter held out in OUT/test), grids fitted at --res (OUT/grids), a tiny U-Net
+    trained on them (OUT/run), N samples (OUT/samples) and md eval of the samples against
+    the held-out shapes.
 
     \b
     Example:
-      md demo --out demo-out
-      md demo --family mug --n 2 --res 48
+      md demo
+      md demo --n 8 --out chairs
+      md demo --from-scratch --out scratch
+      md demo --from-scratch --family mug --shapes 12 --train-steps 200 --out mugs
     """
     began = time.perf_counter()
-    run_device = device
-    shapes = out / "shapes"
-    for index in range(count):
-        mesh, _ = make_instance(family, 0, index)
-        save_mesh(mesh, shapes / f"{family}_{index:04d}.obj")
-    click.echo(f"1/3 wrote {count} {family} meshes to {shapes}")
-
-    grid = registry.get("grid", registry.pick("grid", "auto", device))(resolution=res)
-    fitter = make_fitter(grid, fit_config("fast"), run_device)
-    with shape_bar(count, "fit") as bar:
-        summary = fit_dataset(find_sources([shapes]), out / "grids", fitter, on_progress=bar.update)
-    click.echo(
-        f"2/3 fitted {summary.done} grids ({grid.key}, median chamfer "
-        f"{summary.median_chamfer:.2e}) in {out / 'grids'}"
-    )
-
-    records = sorted((out / "grids").glob("*.safetensors"))
-    for record_path in records:
-        mesh = record_to_mesh(load_record(record_path), cleanup=CleanupConfig())
-        save_mesh(mesh, out / "meshes" / f"{record_path.stem}.obj")
-    write_fit_preview(records[:4], out / "preview.png", device=run_device)
-    click.echo(
-        f"3/3 extracted {len(records)} meshes to {out / 'meshes'}, preview {out / 'preview.png'}"
-    )
+    if from_scratch:
+        scratch = Scratch(family, shapes, res, train_steps)
+        _from_scratch(out, count, steps, seed, scratch, device)
+    else:
+        _fit_tour(out, count, seed, device)
     click.echo(f"demo done in {time.perf_counter() - began:.0f} s")
+
+
+def _fit_tour(out: Path, count: int, seed: int, device) -> None:
+    _md("shapes", family="chair", n=count, seed=seed, test_fraction=0, out=out / "shapes")
+    _md("fit", out / "shapes", out=out / "grids", res=32, preset="fast", batch=count, device=device)
+    for record in sorted((out / "grids").glob("*.safetensors")):
+        _md("extract", record, output=out / "meshes" / f"{record.stem}.obj")
+    click.echo(
+        f"demo: {count} chairs in {out / 'shapes'}, their grids in {out / 'grids'}, the "
+        f"grids' meshes in {out / 'meshes'}; preview {out / 'grids' / 'preview.png'}"
+    )
+
+
+@dataclass(frozen=True)
+class Scratch:
+    """What --from-scratch makes: ``shapes`` of ``family`` at grid size ``res``, trained for
+    ``train_steps``."""
+
+    family: str
+    shapes: int
+    res: int
+    train_steps: int
+
+
+def _from_scratch(out: Path, count: int, steps: int, seed: int, s: Scratch, device) -> None:
+    shapes = dict(family=s.family, n=s.shapes, seed=seed, test_fraction=SCRATCH_TEST_FRACTION)
+    click.echo("== 1/5 shapes")
+    _md("shapes", **shapes, split="train", out=out / "shapes")
+    _md("shapes", **shapes, split="test", out=out / "test")
+    click.echo("== 2/5 fit")
+    try:
+        _md(
+            "fit",
+            out / "shapes",
+            out=out / "grids",
+            res=s.res,
+            preset="fast",
+            batch=8,
+            device=device,
+        )
+    except SystemExit as exc:  # md fit exits 1 when a shape failed; the others carry on
+        if exc.code != 1:
+            raise
+        click.echo("demo: going on with the shapes that fitted")
+    click.echo("== 3/5 train")
+    _md(
+        "train",
+        out / "grids",
+        out=out / "run",
+        denoiser="unet3d",
+        preset="tiny",
+        steps=s.train_steps,
+        batch=8,
+        lr=1e-3,
+        warmup=100,
+        ema_decay=0.995,
+        checkpoint_every=s.train_steps,
+        seed=seed,
+        device=device,
+    )
+    click.echo("== 4/5 sample")
+    _md(
+        "sample",
+        out / "run",
+        n=count,
+        steps=steps,
+        seed=seed,
+        batch=count,
+        device=device,
+        out=out / "samples",
+    )
+    click.echo(f"== 5/5 eval: samples against the held-out {s.family}s")
+    _md("eval", out / "samples", out / "test", points=512, emd="exact", device=device)
