@@ -64,9 +64,9 @@ class UNet3DConfig(DenoiserConfig):
             num_heads=1,
             groups=32,
         ),
-        # R=32 on a GPU, or a patient CPU: the field defaults
+        # R=32 on a GPU: the field defaults
         "small": {},
-        # R=32 on a CPU: the bundled model (1.5M parameters, 6 MB in float32)
+        # R=32 sampling on a CPU (1.5M parameters, 6 MB in float32): the bundled model's
         "compact": dict(width=16, channel_mult=(1, 2, 2, 2), num_res_blocks=2),
         # CPU tests at R=8..16
         "tiny": dict(
