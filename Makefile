@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test lint clean
+.PHONY: demo test lint clean mutation
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -24,5 +24,16 @@ lint: $(VENV)/.installed
 test: lint
 	$(BIN)/python -m pytest
 
+# Mutation testing of the numeric core (tools/mutation.py, docs/testing.md): by hand, never
+# part of test or CI, about 20 minutes on one core. mutmut goes into the venv on first use.
+MUTMUT := mutmut==3.10.0
+
+$(BIN)/mutmut: $(VENV)/.installed
+	$(BIN)/pip install -q '$(MUTMUT)'
+	touch $@
+
+mutation: $(BIN)/mutmut
+	$(BIN)/python tools/mutation.py
+
 clean:
-	rm -rf $(VENV) demo-out
+	rm -rf $(VENV) demo-out build/mutation

@@ -60,13 +60,19 @@ class FileDigest:
 
 def is_record_name(name: Any) -> bool:
     """A plain file name inside the dataset folder: never a path out of it."""
-    return isinstance(name, str) and name not in ("", ".", "..") and Path(name).name == name
+    return (
+        isinstance(name, str)
+        and name not in ("", ".", "..")
+        and "\x00" not in name  # no file name holds one: opening it would raise
+        and Path(name).name == name
+    )
 
 
 def _is_entry(value: Any) -> bool:
     return (
         isinstance(value, dict)
         and isinstance(value.get("source"), str)
+        and "\x00" not in value["source"]  # no path holds one: source_key would raise
         and is_record_name(value.get("record"))
         and isinstance(value.get("status"), str)
     )

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import torch
 import trimesh
@@ -40,6 +41,9 @@ def test_fit_records_failures_and_resumes(cli, tmp_path):
     assert "zero.ply" in result.output and "empty" in result.output
     records = sorted(p.name for p in out.glob("*.safetensors"))
     assert records == ["box0.safetensors", "box1.safetensors"]
+    lines = [json.loads(x) for x in (out / "manifest.jsonl").read_text().splitlines()]
+    ok = [line for line in lines if line["status"] == "ok"]
+    assert len(ok) == 2 and all(line["chamfer"] < 0.9 * line["chamfer_unfitted"] for line in ok)
 
     again = invoke(cli, "fit", str(shapes), "--out", str(out), *FAST)
     assert "0 fitted, 2 already done, 1 failed" in again.output
@@ -49,6 +53,40 @@ def test_fit_records_failures_and_resumes(cli, tmp_path):
     assert extracted.exit_code == 0
     mesh = load_trimesh(mesh_path)
     assert len(mesh.faces) > 0 and mesh.bounds[1].max() < 0.5
+
+
+def test_fit_then_extract_gives_the_sphere_it_was_given(cli, tmp_path):
+    """Fails if md fit stops optimising: each bound sits between a fitted and an unfitted
+    grid. R=24 is the coarsest bcc grid whose tets cover the normalised box [-0.45, 0.45]^3
+    (its boundary zigzags one lattice step in from [-0.5, 0.5]^3)."""
+    from scipy.spatial import cKDTree
+
+    shapes, out = tmp_path / "shapes", tmp_path / "grids"
+    ball = trimesh.creation.icosphere(4, radius=1.0)
+    save_mesh(ball, shapes / "ball.obj")
+    args = ["--res", "24", "--preset", "fast", "--iters", "20", "--device", "cpu", "--no-preview"]
+    assert invoke(cli, "fit", str(shapes), "--out", str(out), *args).exit_code == 0
+    (line,) = [json.loads(x) for x in (out / "manifest.jsonl").read_text().splitlines()]
+    # measured 0.25: the chamfer md reports is the fitted surface's, not the unfitted one's
+    assert line["status"] == "ok" and line["chamfer"] < 0.5 * line["chamfer_unfitted"], line
+
+    mesh_path = tmp_path / "ball.ply"
+    assert (
+        invoke(cli, "extract", str(out / "ball.safetensors"), "-o", str(mesh_path)).exit_code == 0
+    )
+    mesh = load_trimesh(mesh_path)
+    radius = 0.45 / np.abs(ball.vertices).max()  # md fit scales the longest side to 0.9
+    step = 1 / 23  # bcc-24
+    ours = trimesh.sample.sample_surface(mesh, 30000, seed=1)[0]
+    theirs = np.random.default_rng(2).standard_normal((10000, 3))
+    theirs *= radius / np.linalg.norm(theirs, axis=1, keepdims=True)
+    to_sphere = (np.linalg.norm(ours, axis=1) - radius) ** 2
+    cd = to_sphere.mean() + (cKDTree(ours).query(theirs)[0] ** 2).mean()
+    # measured: chamfer 0.022 steps^2 and every vertex within 0.23 steps of the sphere when
+    # fitted, 0.19 and 1.0 with the offsets left at zero
+    assert cd < 0.06 * step**2, cd / step**2
+    assert np.abs(np.linalg.norm(mesh.vertices, axis=1) - radius).max() < 0.5 * step
+    assert mesh.is_watertight and mesh.volume == pytest.approx(4 / 3 * np.pi * radius**3, rel=0.03)
 
 
 def test_fit_shard_takes_its_share(cli, tmp_path):
@@ -124,16 +162,6 @@ def test_bench_fit_prints_a_row_per_setting(cli):
         assert 0.5 < nc <= 1 and 0 < f <= 1
     # fitting longer on the finer grid gets closer to the source
     assert float(rows[3].split()[6]) < float(rows[2].split()[6])
-
-
-def test_demo_writes_every_stage(cli, tmp_path):
-    out = tmp_path / "demo"
-    result = invoke(cli, "demo", "--out", str(out), "--n", "1", "--res", "16", "--device", "cpu")
-    assert result.exit_code == 0, result.output
-    assert (out / "shapes" / "chair_0000.obj").is_file()
-    assert (out / "grids" / "chair_0000.safetensors").is_file()
-    assert len(load_trimesh(out / "meshes" / "chair_0000.obj").faces) > 100
-    assert (out / "preview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 # hostile input: each is one line naming the path and the fix, never a traceback ----------

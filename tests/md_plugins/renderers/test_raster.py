@@ -103,6 +103,18 @@ def test_triangles_crossing_the_near_plane_are_dropped(backend):
     assert (renderer.render(ahead, cam, 16, 1).tri_id >= 0).sum() > 4
 
 
+@pytest.mark.parametrize("backend", [TorchRasterizer, WarpRasterizer])
+def test_fragments_beyond_the_far_plane_are_not_drawn(backend):
+    cam = look_at(torch.tensor([[0.0, 0.0, 3.0]]), far=2.9)
+    square = torch.tensor([[-0.3, -0.3, 0.0], [0.3, -0.3, 0.0], [0.3, 0.3, 0.0], [-0.3, 0.3, 0.0]])
+    faces = torch.tensor([[0, 1, 2], [0, 2, 3]])
+    renderer = backend()
+    beyond = renderer.render(Mesh(square, faces), cam, 16, 1)  # at depth 3
+    assert torch.all(beyond.tri_id < 0)
+    near = square + torch.tensor([0.0, 0.0, 0.2])  # at depth 2.8
+    assert (renderer.render(Mesh(near, faces), cam, 16, 1).tri_id >= 0).sum() > 4
+
+
 def test_renderers_are_registered():
     registry = Registry(builtins=True, entry_points=False)
     assert {"torch", "warp"} <= set(registry.names("renderer"))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 import trimesh
@@ -14,8 +15,8 @@ from mdcore.fit.dataset import Shard, find_sources, fit_dataset
 from mdcore.fit.fitter import Fitter, make_target, sdf_edge_regulariser, surface_vertices
 from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.mesh_io import save_mesh
-from mdcore.geometry.surface_points import chamfer, sample_surface
-from mdcore.records.record import load_record, record_to_mesh
+from mdcore.geometry.surface_points import sample_surface
+from mdcore.records.record import GridRecord, load_record, record_to_mesh, save_record
 
 CONFIG = fit_config("fast", iters_sdf=12, iters_offsets=24, image_size=64, eval_points=4000)
 
@@ -64,7 +65,130 @@ def test_reported_chamfer_is_the_extracted_surface_against_the_source(fitted):
     f, target, result = fitted
     (mesh,) = f.extract(result.sdf[None], result.deform[None])
     points = sample_surface(mesh.verts, mesh.faces, 4000, torch.Generator().manual_seed(5))
-    assert float(chamfer(points, target.points[:4000])) == pytest.approx(result.chamfer, rel=0.3)
+    # squared nearest-neighbour distances both ways, by brute force (not the fit's chamfer)
+    squared = torch.cdist(points.double(), target.points[:4000].double()) ** 2
+    expected = float(squared.min(1).values.mean() + squared.min(0).values.mean())
+    assert expected == pytest.approx(result.chamfer, rel=0.25)
+
+
+# end to end: fit -> record -> mesh, against references that share no code with the fit -----
+
+RADIUS = 0.3
+
+
+def sphere() -> Mesh:
+    return Mesh.from_trimesh(trimesh.creation.icosphere(4, radius=RADIUS))
+
+
+def sphere_chamfer(mesh: Mesh, n: int = 30000) -> float:
+    """Chamfer (squared distances) between a mesh and the exact sphere, sampled by trimesh:
+    mesh samples against the analytic distance, sphere samples against dense mesh samples."""
+    from scipy.spatial import cKDTree
+
+    tm = mesh.to_trimesh()
+    ours = trimesh.sample.sample_surface(tm, n, seed=1)[0]
+    rng = np.random.default_rng(2)
+    theirs = rng.standard_normal((n // 3, 3))
+    theirs *= RADIUS / np.linalg.norm(theirs, axis=1, keepdims=True)
+    to_sphere = (np.linalg.norm(ours, axis=1) - RADIUS) ** 2
+    to_mesh = cKDTree(ours).query(theirs)[0] ** 2
+    return float(to_sphere.mean() + to_mesh.mean())
+
+
+def record_of(f: Fitter, result) -> GridRecord:
+    return GridRecord(
+        result.sdf, result.deform, f.grid.name, f.grid.resolution, f.config.deform_scale
+    )
+
+
+@pytest.fixture(scope="module")
+def fitted_sphere(tmp_path_factory):
+    """The sphere fitted at R=16, saved as a record and extracted from the loaded record."""
+    f = fitter()
+    result = f.fit([make_target(sphere(), CONFIG, torch.device("cpu"))])[0]
+    path = tmp_path_factory.mktemp("sphere") / "sphere.safetensors"
+    save_record(path, record_of(f, result))
+    return f, result, record_to_mesh(load_record(path))
+
+
+def test_a_fitted_sphere_is_within_a_fixed_distance_of_the_sphere(fitted_sphere):
+    f, result, mesh = fitted_sphere
+    step = f.grid.spacing
+    # fixed bounds, measured: chamfer 0.007 steps^2 (0.21 with pass 2 skipped), every vertex
+    # within 0.43 steps of the sphere (1.05), volume 0.6% short (10% over)
+    assert sphere_chamfer(mesh) < 0.02 * step**2
+    tm = mesh.to_trimesh()
+    assert np.abs(np.linalg.norm(tm.vertices, axis=1) - RADIUS).max() < 0.6 * step
+    assert tm.is_watertight
+    assert tm.volume == pytest.approx(4 / 3 * np.pi * RADIUS**3, rel=0.02)
+
+
+def test_the_record_holds_the_fit_result_and_extracts_its_surface(fitted_sphere):
+    f, result, mesh = fitted_sphere
+    (direct,) = f.extract(result.sdf[None], result.deform[None])
+    assert result.deform.abs().max() > 0.3  # offsets did move vertices
+    torch.testing.assert_close(
+        mesh.verts, direct.verts.detach(), rtol=0, atol=1e-3 * f.grid.spacing
+    )
+    assert torch.equal(mesh.faces, direct.faces)
+
+
+def test_the_second_pass_moves_the_surface_onto_the_shape(fitted_sphere):
+    from dataclasses import replace
+
+    f, result, mesh = fitted_sphere
+    without = replace(CONFIG, iters_offsets=0)
+    signs_only = fitter(config=without)
+    first = signs_only.fit([make_target(sphere(), without, torch.device("cpu"))])[0]
+    assert first.deform.abs().max() == 0  # pass 1 leaves the offsets alone
+    (unmoved,) = signs_only.extract(first.sdf[None], first.deform[None])
+    # measured 0.007 steps^2 with pass 2 and 0.21 without: pass 2 is what fits the shape
+    assert sphere_chamfer(mesh) < 0.1 * sphere_chamfer(unmoved)
+    assert result.chamfer < 0.5 * first.chamfer
+
+
+class RecordingFitter(Fitter):
+    """A fitter that keeps what it returned, to compare the dataset's files with."""
+
+    def fit(self, targets, on_step=None):
+        self.results = super().fit(targets, on_step)
+        return self.results
+
+
+def test_fit_dataset_writes_the_fit_result_and_a_mesh_close_to_the_source(tmp_path):
+    from scipy.spatial import cKDTree
+
+    shapes, out = tmp_path / "shapes", tmp_path / "grids"
+    source = trimesh.Trimesh(blob().verts.numpy(), blob().faces.numpy())
+    save_mesh(source, shapes / "blob.obj")
+    f = RecordingFitter(
+        get("grid", "bcc")(resolution=16),
+        get("extractor", "marching-tets")(),
+        get("renderer", "torch")(device="cpu"),
+        CONFIG,
+        torch.device("cpu"),
+    )
+    assert fit_dataset(find_sources([shapes]), out, f).done == 1
+    (result,) = f.results
+    record = load_record(out / "blob.safetensors")
+    assert torch.equal(record.sdf, result.sdf)
+    assert torch.equal(record.deform, result.deform.half().float())  # stored as float16
+    assert record.deform.abs().max() > 0.3 and record.deform_scale == CONFIG.deform_scale
+    (line,) = [json.loads(x) for x in (out / "manifest.jsonl").read_text().splitlines()]
+    assert line["chamfer"] == result.chamfer == record.metadata["chamfer"]
+
+    # the record's mesh against the source as load_mesh normalises it: box centre at 0,
+    # longest side 0.9, worked out here by hand
+    lo, hi = source.bounds
+    normalised = trimesh.Trimesh(
+        (source.vertices - (lo + hi) / 2) * 0.9 / (hi - lo).max(), source.faces
+    )
+    mesh = record_to_mesh(record).to_trimesh()
+    ours = trimesh.sample.sample_surface(mesh, 30000, seed=3)[0]
+    theirs = trimesh.sample.sample_surface(normalised, 30000, seed=4)[0]
+    cd = (cKDTree(theirs).query(ours)[0] ** 2).mean() + (cKDTree(ours).query(theirs)[0] ** 2).mean()
+    # measured 0.12 steps^2 fitted and 0.37 unfitted (pass 2 skipped, or offsets lost)
+    assert cd < 0.2 * f.grid.spacing**2, cd / f.grid.spacing**2
 
 
 def test_sdf_regulariser_is_zero_without_crossings_and_charges_crossings():
@@ -79,6 +203,36 @@ def test_sdf_regulariser_is_zero_without_crossings_and_charges_crossings():
     assert g[s > 0].max() > 0 and g[s < 0].min() < 0
     far = s.abs() > 3 * grid.spacing
     assert torch.all(g[far] == 0)
+
+
+def test_sdf_regulariser_and_surface_vertices_against_loops_over_edges_and_tets():
+    """Against the definitions, written out edge by edge and tet by tet in numpy."""
+    grid = get("grid", "bcc")(resolution=8)
+    rng = np.random.default_rng(4)
+    sdf = np.linalg.norm(grid.verts, axis=1) - 0.3 + rng.normal(0, 0.05, (2, grid.num_verts))
+    sdf[1] = -sdf[0]  # the same surface seen from the other side
+    edge_terms = []
+    for row in sdf:
+        terms = []
+        for a, b in grid.edges:
+            if (row[a] > 0) != (row[b] > 0):
+                for x, other in ((row[a], row[b]), (row[b], row[a])):
+                    target = float(other > 0)  # pull each end towards the other's sign
+                    terms.append(np.log1p(np.exp(-abs(x))) + max(x, 0) - x * target)
+        edge_terms.append(terms)
+    # the two ends' cross-entropies, each averaged over all crossing edges of the batch
+    expected = 2 * np.mean(sum(edge_terms, []))
+    got = sdf_edge_regulariser(grid, torch.from_numpy(sdf))
+    assert float(got) == pytest.approx(expected, rel=1e-12)
+
+    used = np.zeros_like(sdf, dtype=bool)
+    for b, row in enumerate(sdf):
+        for tet in grid.tets:
+            outside = row[tet] > 0
+            if outside.any() and not outside.all():
+                used[b, tet] = True
+    assert 0 < used.sum() < used.size
+    assert np.array_equal(surface_vertices(grid, torch.from_numpy(sdf)).numpy(), used)
 
 
 def write_meshes(folder, count):

@@ -38,6 +38,23 @@ def test_values_sit_at_their_sites_and_zeros_elsewhere(grid):
     assert not mask[0, 0, 0] and not mask[7, 7, 7]
 
 
+@pytest.mark.parametrize("resolution", [8, 12])
+def test_lattice_axes_are_the_x_y_z_axes_of_space(resolution):
+    """Read from the positions alone, not the grid's own index tables: lattice cell
+    [i, j, k] holds the vertex at (i, j, k) lattice steps from the corner (-0.5, -0.5, -0.5),
+    so a convolution's neighbours along axis d are neighbours in space along axis d."""
+    grid = build(resolution)
+    verts = torch.from_numpy(grid.verts).double()
+    lattice = to_lattice(grid, verts[None])[0]  # [3, R, R, R]: each vertex's own x, y, z
+    steps = torch.arange(resolution, dtype=torch.float64) * grid.spacing - 0.5
+    cells = torch.stack(torch.meshgrid(steps, steps, steps, indexing="ij"))
+    mask = site_mask(grid)
+    assert int(mask.sum()) == grid.num_verts
+    torch.testing.assert_close(lattice[:, mask], cells[:, mask], rtol=0, atol=1e-6)
+    back = from_lattice(grid, cells[None].clone())[0]
+    torch.testing.assert_close(back, verts, rtol=0, atol=1e-6)
+
+
 def test_lattice_to_vertices_to_lattice_keeps_the_sites(grid):
     lattice = torch.randn(1, 2, 8, 8, 8)
     again = to_lattice(grid, from_lattice(grid, lattice))
@@ -65,3 +82,7 @@ def test_bad_shapes_are_md_errors(grid):
         to_lattice(grid, torch.zeros(1, 125, 4))
     with pytest.raises(MdError, match=r"\[B, C, 8, 8, 8\]"):
         from_lattice(grid, torch.zeros(1, 4, 8, 8))
+    with pytest.raises(MdError, match=r"got \[1, 4, 8, 8, 9\]"):
+        from_lattice(grid, torch.zeros(1, 4, 8, 8, 9))
+    with pytest.raises(MdError, match=r"\[B, 126, C\]"):
+        to_lattice(grid, torch.zeros(126, 4))

@@ -51,9 +51,32 @@ def test_numpy_extraction_of_a_plane_puts_vertices_on_it(grid):
     assert (normals[:, 0] > 0).all()  # wound towards +x, the outside
 
 
-def test_bad_shapes_are_one_error(grid):
-    with pytest.raises(MdError, match=r"sdf must be \[B, "):
-        extract_numpy(grid, np.zeros((1, 7)), np.zeros((1, 7, 3)))
+def test_zero_sdf_counts_as_outside_as_in_the_torch_extractor(grid):
+    verts = grid.verts.astype(np.float64)
+    planes = np.unique(verts[:, 0])[[5, 10]]
+    sdf = ((verts[:, 0] - planes[0]) * (verts[:, 0] - planes[1]))[None]  # zero on both planes
+    assert (sdf == 0).sum() > 50
+    (mesh,) = extract_numpy(grid, sdf, verts[None])
+    (same,) = extract_numpy(grid, np.where(sdf == 0, 1.0, sdf), verts[None])
+    (theirs,) = MarchingTets().extract(grid, torch.from_numpy(sdf), torch.from_numpy(verts[None]))
+    assert mesh.num_faces > 0
+    np.testing.assert_array_equal(mesh.faces, same.faces)
+    np.testing.assert_array_equal(mesh.faces, theirs.faces.numpy())
+    np.testing.assert_array_equal(mesh.verts, theirs.verts.numpy())
+
+
+@pytest.mark.parametrize(
+    ("sdf", "positions"),
+    [
+        ((1, 7), (1, 7, 3)),  # neither fits the grid
+        ((1, 1022), (1, 7, 3)),  # the positions do not
+        ((1, 1022), (2, 1022, 3)),  # nor here: another batch size
+        ((1022,), (1, 1022, 3)),  # no batch dimension
+    ],
+)
+def test_bad_shapes_are_one_error(grid, sdf, positions):
+    with pytest.raises(MdError, match=r"sdf must be \[B, 1022\] and positions \[B, 1022, 3\]"):
+        extract_numpy(grid, np.zeros(sdf), np.zeros(positions))
 
 
 def test_cleanup_takes_numpy_meshes_and_agrees_with_torch(grid):

@@ -25,6 +25,27 @@ def test_samples_lie_on_the_surface_spread_by_area():
     assert torch.bincount(octant, minlength=8).float().div(20000).sub(1 / 8).abs().max() < 0.01
 
 
+def test_sampling_is_seeded_and_handles_one_face_and_none():
+    from mdcore.geometry.surface_points import sample_surface_faces
+
+    verts, faces = sphere(subdivisions=1)
+    a = sample_surface(verts, faces, 300, torch.Generator().manual_seed(7))
+    b = sample_surface(verts, faces, 300, torch.Generator().manual_seed(7))
+    c = sample_surface(verts, faces, 300, torch.Generator().manual_seed(8))
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    # one triangle: every point inside it, as barycentric weights >= 0 show
+    tri = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 2.0, 0.0]], dtype=torch.float64)
+    points, face = sample_surface_faces(tri, torch.tensor([[0, 1, 2]]), 500)
+    assert torch.equal(face, torch.zeros(500, dtype=torch.int64))
+    u, v = points[:, 0], points[:, 1] / 2
+    assert (u >= 0).all() and (v >= 0).all() and (u + v <= 1).all() and (points[:, 2] == 0).all()
+    assert 0.3 < float(u.mean()) < 0.37  # uniform over the triangle: mean weight 1/3
+    # no faces: zero points on no face
+    points, face = sample_surface_faces(tri, torch.zeros(0, 3, dtype=torch.int64), 4)
+    assert points.shape == (4, 3) and points.dtype == torch.float64 and (points == 0).all()
+    assert face.dtype == torch.int64 and face.tolist() == [-1] * 4
+
+
 def test_samples_carry_gradients_to_the_vertices():
     verts, faces = sphere(subdivisions=1)
     verts.requires_grad_(True)
@@ -45,6 +66,24 @@ def test_chamfer_of_a_shifted_copy():
     shifted = points + torch.tensor([0.01, 0.0, 0.0], dtype=torch.float64)
     # each point's nearest neighbour is its twin, 0.01 away: 1e-4 squared, each way
     assert chamfer(points, shifted).item() == pytest.approx(2e-4, rel=1e-9)
+
+
+def test_chamfer_is_symmetric_and_counts_both_directions():
+    from scipy.spatial.distance import cdist
+
+    g = torch.Generator().manual_seed(2)
+    a = torch.rand(200, 3, generator=g, dtype=torch.float64)
+    b = torch.cat([a[:50], torch.rand(150, 3, generator=g, dtype=torch.float64) + 0.5])
+    squared = cdist(a.numpy(), b.numpy(), "sqeuclidean")
+    expected = squared.min(1).mean() + squared.min(0).mean()
+    assert chamfer(a, b).item() == pytest.approx(expected, rel=1e-12)
+    assert chamfer(b, a).item() == pytest.approx(expected, rel=1e-12)
+    # a subset is at distance 0 from its superset one way only; both ways count
+    subset = a[:50]
+    one_way = cdist(a.numpy(), subset.numpy(), "sqeuclidean").min(1).mean()
+    assert one_way > 0.01 and chamfer(subset, a).item() == pytest.approx(one_way, rel=1e-12)
+    batched = chamfer(torch.stack([a, b]), torch.stack([b, a]))
+    torch.testing.assert_close(batched, torch.tensor([expected, expected], dtype=torch.float64))
 
 
 def test_winding_numbers_inside_outside_and_overlaps():

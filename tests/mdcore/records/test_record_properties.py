@@ -6,11 +6,13 @@ import json
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import save
 
-from mdcore.records.record import GridRecord, RecordError, load_record
+from mdcore import get
+from mdcore.records.record import GridRecord, RecordError, load_record, record_to_mesh, save_record
 
 hypothesis = pytest.importorskip("hypothesis")
 st = hypothesis.strategies
@@ -93,3 +95,59 @@ def test_one_bad_field_of_a_good_record_only_raises_record_error(tensor_dict, ke
     metadata[key] = value
     good = {"sdf": torch.ones(126, dtype=torch.int8), "deform": torch.zeros(126, 3).half()}
     loads_or_record_error(save({**good, **tensor_dict}, metadata=metadata))
+
+
+JSON = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**53), 2**53)
+    | st.text(max_size=8)
+    | st.floats(allow_nan=False, allow_infinity=False),
+    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=5), inner),
+    max_leaves=10,
+)
+
+
+@st.composite
+def grid_records(draw):
+    """A record of a random state on a small bcc grid: sdf ±1 (as fitted) or real valued,
+    offsets anywhere in [-1, 1] (some exactly 0 or ±1), any scale and JSON metadata."""
+    resolution = draw(st.sampled_from([4, 6, 8]))
+    n = get("grid", "bcc").num_verts(resolution)
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    if draw(st.booleans()):
+        sdf = np.where(rng.random(n) < draw(st.floats(0, 1)), -1.0, 1.0)
+    else:
+        sdf = rng.uniform(-1, 1, n)
+    deform = rng.uniform(-1, 1, (n, 3))
+    deform[rng.random((n, 3)) < 0.2] = draw(st.sampled_from([0.0, 1.0, -1.0]))
+    return GridRecord(
+        torch.from_numpy(sdf).float(),
+        torch.from_numpy(deform).float(),
+        "bcc",
+        resolution,
+        draw(st.floats(1e-3, 100.0)),
+        draw(st.dictionaries(st.text(max_size=8), JSON, max_size=4)),
+    )
+
+
+@hypothesis.settings(SETTINGS, max_examples=50)
+@hypothesis.given(grid_records())
+def test_random_records_round_trip(record):
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "r.safetensors"
+        save_record(path, record)
+        back = load_record(path)
+    binary = bool((record.sdf.abs() == 1).all())
+    assert torch.equal(back.sdf, record.sdf if binary else record.sdf.half().float())
+    assert torch.equal(back.deform, record.deform.half().float())  # float16, nothing else lost
+    assert (back.grid, back.resolution) == (record.grid, record.resolution)
+    assert back.deform_scale == record.deform_scale  # exactly: written as repr
+    assert back.metadata == record.metadata
+    # and the loaded record extracts the surface of the state it was given
+    grid = get("grid", "bcc")(resolution=record.resolution)
+    positions = grid.positions(record.deform.half().float()[None], record.deform_scale)
+    (expected,) = get("extractor", "marching-tets")().extract(grid, back.sdf[None], positions)
+    mesh = record_to_mesh(back, extractor="marching-tets")
+    assert torch.equal(mesh.faces, expected.faces)
+    torch.testing.assert_close(mesh.verts, expected.verts)

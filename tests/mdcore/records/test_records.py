@@ -66,6 +66,16 @@ def test_binary_sdf_stored_as_int8_and_round_trips(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["r.safetensors"]  # no temp file left
 
 
+def test_the_largest_deform_scale_is_accepted(tmp_path):
+    from mdcore.records.record import MAX_DEFORM_SCALE
+
+    rec = record(torch.ones(V8), torch.zeros(V8, 3), deform_scale=MAX_DEFORM_SCALE)
+    save_record(tmp_path / "r.safetensors", rec)
+    assert load_record(tmp_path / "r.safetensors").deform_scale == MAX_DEFORM_SCALE == 100.0
+    with pytest.raises(RecordError, match="deform_scale is 100.5"):
+        save_record(tmp_path / "r.safetensors", record(rec.sdf, rec.deform, deform_scale=100.5))
+
+
 def test_real_valued_sdf_kept_as_float16(tmp_path):
     sdf = torch.linspace(-1, 1, V8)
     save_record(tmp_path / "r.safetensors", record(sdf, torch.zeros(V8, 3)))
@@ -76,7 +86,10 @@ def test_unreadable_records_give_one_clear_error(tmp_path):
     with pytest.raises(RecordError, match="no such grid record"):
         load_record(tmp_path / "missing.safetensors")
     (tmp_path / "junk.safetensors").write_bytes(b"\x00" * 40)
-    with pytest.raises(RecordError, match="not a readable grid record"):
+    # the reader's own reason comes along, on the same line
+    with pytest.raises(
+        RecordError, match=r"not a readable grid record \(SafetensorError: .*header"
+    ):
         load_record(tmp_path / "junk.safetensors")
 
 
@@ -167,10 +180,14 @@ def test_save_refuses_what_would_not_load_back(tmp_path):
         (record(torch.ones(V8), torch.zeros(V8, 2)), r"deform has shape \[126, 2\]"),
         (record(torch.ones(V8), torch.zeros(V8, 3), deform_scale=NAN), "deform_scale is nan"),
         (record(torch.ones(100), torch.zeros(100, 3)), "100 vertices"),
+        (record(torch.ones(V8, 1), torch.zeros(V8, 3)), r"sdf has shape \[126, 1\], expected"),
+        (record(torch.ones(0), torch.zeros(0, 3)), r"sdf has shape \[0\], expected \[V\]"),
+        (record(torch.ones(V8), torch.zeros(V8, 3), deform_scale=0.0), "deform_scale is 0.0"),
     ]
     for rec, problem in bad:
-        with pytest.raises(RecordError, match=problem):
+        with pytest.raises(RecordError, match=problem) as error:
             save_record(path, rec)
+        assert str(error.value).startswith(f"{path}: ")
     assert list(tmp_path.iterdir()) == []
 
 

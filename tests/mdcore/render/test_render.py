@@ -183,6 +183,27 @@ def test_antialiased_edge_follows_subpixel_motion():
     assert abs((areas[1] - areas[0]) - expected) < 0.25 * expected
 
 
+def test_antialiased_area_of_slanted_triangles_is_their_exact_area():
+    """Facing the camera, a triangle's image is its shape scaled by focal / distance, so its
+    exact area in pixels is known; the soft mask must add up to it far better than the hard
+    pixel count does (measured: 0.05% against 0.3% on average)."""
+    renderer = TorchRasterizer()
+    cam = look_at(torch.tensor([[0.0, 0.0, 2.0]], dtype=torch.float64), fov_deg=FOV)
+    base = torch.tensor([[-0.5, -0.4], [0.45, -0.2], [-0.1, 0.5]], dtype=torch.float64)
+    soft, hard = [], []
+    for k in range(8):
+        t = 0.37 * k + 0.1
+        turn = torch.tensor([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
+        xy = 0.9 * base @ turn.T.double()
+        verts = torch.cat([xy, torch.zeros(3, 1, dtype=torch.float64)], dim=1)
+        out = renderer.render(Mesh(verts, torch.tensor([[0, 1, 2]])), cam, SIZE, layers=1)
+        (ax, ay), (bx, by), (cx, cy) = (xy * focal() / 2.0).tolist()
+        area = 0.5 * abs((bx - ax) * (cy - ay) - (cx - ax) * (by - ay))
+        soft.append(abs(float(out.mask.sum()) - area) / area)
+        hard.append(abs(int((out.tri_id >= 0).sum()) - area) / area)
+    assert sum(soft) / 8 < 0.0015 and sum(soft) < 0.3 * sum(hard)
+
+
 def test_packed_meshes_keep_their_own_ids_and_views():
     box = cube()
     ball = Mesh.from_trimesh(trimesh.creation.icosphere(2, radius=0.6))

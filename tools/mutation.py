@@ -1,0 +1,193 @@
+"""``make mutation``: mutmut on md's numeric core, in a throw-away copy of the tree.
+
+By hand, not in CI: about 20 minutes on one core. The copy lays each import package out
+under its import name (``plugins/`` as ``md_plugins/`` and so on), so that mutmut's module
+names (taken from file paths) are the ones the code is imported as; nothing in the working
+tree is touched. Each mutant runs only the tests that reached its function (mutmut's stats
+run), fastest first, stopping at the first failure. The report (counts per module, every
+survivor's diff) is printed and written to ``<dir>/report.md``; docs/testing.md keeps the
+last one and says why each survivor is acceptable.
+
+    python tools/mutation.py [--dir build/mutation] [--max-children 1] [NAME_GLOB ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections import Counter, defaultdict
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+#: import package -> folder in the repository
+PACKAGES = {
+    "mdcore": "mdcore",
+    "md_plugins": "plugins",
+    "md_cli": "cli",
+    "md_exporters": "exporters",
+    "md_models": "models",
+}
+
+#: what is mutated: module -> the functions (mutmut's mangled names, globs) whose mutants run
+SCOPE = {
+    "mdcore/geometry/marching_tets_numpy.py": ["x_*"],
+    "mdcore/geometry/extract.py": ["x_*"],
+    "md_plugins/extractors/marching_tets.py": ["xǁMarchingTetsǁextract*"],
+    "mdcore/geometry/lattice.py": ["x_*"],
+    "mdcore/render/interpolate.py": ["x_*"],
+    "mdcore/render/screen.py": ["x_*"],
+    "mdcore/records/record.py": ["x_save_record*", "x_load_record*", "x__state_problem*"],
+    "mdcore/fit/fitter.py": ["x_sdf_edge_regulariser*", "x_surface_vertices*"],
+    "mdcore/geometry/surface_points.py": ["x_chamfer*", "x_one_sided*", "x_sample_surface_*"],
+}
+
+#: the tests mutmut may run: the fast, targeted ones of those modules (the stats run finds
+#: which of them reach each function)
+TESTS = [
+    "tests/mdcore/geometry/test_lattice.py",
+    "tests/mdcore/geometry/test_marching_tets_numpy.py",
+    "tests/mdcore/geometry/test_surface_points.py",
+    "tests/md_plugins/extractors/test_marching_tets.py",
+    "tests/md_plugins/extractors/test_marching_tets_reference.py",
+    "tests/mdcore/render/test_perspective.py",
+    "tests/mdcore/render/test_render.py",
+    "tests/md_plugins/renderers/test_raster.py",
+    "tests/mdcore/records/test_records.py",
+    "tests/mdcore/records/test_record_properties.py",
+    "tests/mdcore/fit/test_fit.py",
+]
+#: too slow to run per mutant (a minute each); the fit's bounds are checked by the others
+DESELECT = ["tests/mdcore/fit/test_fit.py::test_fitting_four_times_longer_is_not_worse"]
+
+
+def lines(values) -> str:
+    return "".join(f"\n    {v}" for v in values)
+
+
+def prepare(work: Path) -> None:
+    """A fresh copy of the packages under their import names, the tests, and mutmut's config."""
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+    for package, folder in PACKAGES.items():
+        if (REPO / folder).is_dir():
+            shutil.copytree(REPO / folder, work / package, ignore=ignore)
+    shutil.copytree(REPO / "tests", work / "tests", ignore=ignore)
+    shutil.copy(REPO / "pyproject.toml", work / "pyproject.toml")  # pytest's settings
+    # mutmut copies the packages into mutants/ and imports them from there; the folder must
+    # exist before Python starts, or the first import caches it as missing and md's editable
+    # install quietly serves the unmutated working tree instead
+    (work / "mutants").mkdir()
+    packages = [p for p, folder in PACKAGES.items() if (REPO / folder).is_dir()]
+    pytest_args = ["-p", "no:cacheprovider", *(f"--deselect={test}" for test in DESELECT)]
+    (work / "setup.cfg").write_text(
+        "[mutmut]\n"
+        f"source_paths ={lines(['mdcore', 'md_plugins'])}\n"
+        f"also_copy ={lines(p for p in packages if p not in ('mdcore', 'md_plugins'))}\n"
+        f"only_mutate ={lines(SCOPE)}\n"
+        # error messages are checked by the tests that want them; mutating every string
+        # would bury the numeric survivors under message survivors
+        f"disable_mutation_types ={lines(['string'])}\n"
+        f"pytest_add_cli_args_test_selection ={lines(TESTS)}\n"
+        f"pytest_add_cli_args ={lines(pytest_args)}\n"
+        "timeout_multiplier = 5.0\n"
+        "timeout_constant = 30.0\n"
+    )
+
+
+def mutant_globs() -> list[str]:
+    globs = []
+    for path, functions in SCOPE.items():
+        module = path[: -len(".py")].replace("/", ".")
+        globs += [f"{module}.{function}" for function in functions]
+    return globs
+
+
+def statuses(work: Path) -> dict[str, str]:
+    """mutant name -> mutmut's status, from ``mutmut results --all true``."""
+    out = run_mutmut(work, ["results", "--all", "true"], capture=True).stdout
+    found = {}
+    for line in out.splitlines():
+        name, sep, status = line.strip().rpartition(": ")
+        if sep and "__mutmut_" in name:
+            found[name] = status
+    return found
+
+
+def run_mutmut(work: Path, args: list[str], capture: bool = False):
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(work / "mutants"))
+    env.setdefault("MD_CACHE_DIR", str(work / "cache"))
+    mutmut = Path(sys.executable).with_name("mutmut")
+    return subprocess.run(
+        [str(mutmut), *args], cwd=work, env=env, text=True, capture_output=capture, check=False
+    )
+
+
+def in_scope(name: str, globs: list[str]) -> bool:
+    from fnmatch import fnmatch
+
+    return any(fnmatch(name, g) for g in globs)
+
+
+def report(work: Path, globs: list[str], seconds: float) -> str:
+    found = {k: v for k, v in statuses(work).items() if in_scope(k, globs)}
+    by_module: dict[str, Counter] = defaultdict(Counter)
+    for name, status in found.items():
+        by_module[name.rpartition(".")[0]][status] += 1
+    kinds = sorted({s for c in by_module.values() for s in c})
+    total = Counter(found.values())
+    out = [
+        f"mutmut {mutmut_version()} on {len(found)} mutants in {seconds / 60:.0f} min "
+        f"(one core): " + ", ".join(f"{total[k]} {k}" for k in kinds),
+        "",
+        "| module | " + " | ".join(kinds) + " |",
+        "| --- |" + " --- |" * len(kinds),
+    ]
+    for module in sorted(by_module):
+        out.append(f"| {module} | " + " | ".join(str(by_module[module][k]) for k in kinds) + " |")
+    survivors = sorted(k for k, v in found.items() if v != "killed")
+    out += ["", f"{len(survivors)} not killed:", ""]
+    for name in survivors:
+        diff = run_mutmut(work, ["show", name], capture=True).stdout.strip().splitlines()
+        changed = [x for x in diff if x.startswith(("+", "-")) and not x.startswith(("+++", "---"))]
+        out.append(f"* `{name}` ({found[name]}): " + " / ".join(f"`{c}`" for c in changed))
+    return "\n".join(out) + "\n"
+
+
+def mutmut_version() -> str:
+    from importlib.metadata import version
+
+    return version("mutmut")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--dir", type=Path, default=REPO / "build" / "mutation")
+    parser.add_argument("--max-children", type=int, default=1)
+    parser.add_argument("--report-only", action="store_true", help="report the last run")
+    parser.add_argument("names", nargs="*", help="mutant name globs (default: the scope)")
+    args = parser.parse_args()
+    work = args.dir.resolve()
+    globs = args.names or mutant_globs()
+    if not args.report_only:
+        began = time.time()
+        prepare(work)
+        done = run_mutmut(work, ["run", "--max-children", str(args.max_children), *globs])
+        if done.returncode != 0:
+            print(f"mutmut run exited {done.returncode}", file=sys.stderr)
+            return done.returncode
+        (work / "seconds").write_text(f"{time.time() - began:.0f}\n")
+    text = report(work, globs, float((work / "seconds").read_text()))
+    (work / "report.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
