@@ -205,9 +205,10 @@ def test_a_signal_mid_step_finishes_the_step_and_checkpoints_it(data, tmp_path, 
         return real_step(x0, step)
 
     session.trainer.step = step_signalled_at_4
+    before = signal.getsignal(signum)  # a background job (nohup, CI) may ignore SIGINT
     with pytest.raises(KeyboardInterrupt, match="after step 5"):
         session.train()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signum) == before
     resumed = open_run(data, cut, resume=True)
     assert resumed.config.step == 5
     resumed.train()
