@@ -15,8 +15,6 @@ from mdcore.geometry.mesh_io import save_mesh
 from mdcore.records.record import GridRecord, save_record
 from mdcore.train.checkpoint import RunConfig
 
-FORMATS = ("obj", "ply", "glb")
-
 
 def write_state(
     out: Path,

@@ -59,3 +59,23 @@ def component_option(kind: str, flag: str | None = None, **kwargs):
         help=f"a registered {kind} (md plugins lists them), or auto.",
         **kwargs,
     )
+
+
+#: the options every verb that writes generated meshes shares (md sample, complete, interpolate)
+mesh_format_option = click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(["obj", "ply", "glb"]),
+    default="obj",
+    show_default=True,
+)
+precision_option = click.option("--precision", type=click.Choice(["fp32", "bf16"]), default="fp32")
+cleanup_option = click.option(
+    "--cleanup/--raw",
+    default=True,
+    show_default=True,
+    help="Remove small parts and Laplacian-smooth (lambda 0.25, 5 steps).",
+)
+ema_option = click.option(
+    "--ema/--no-ema", default=True, show_default=True, help="EMA or raw weights."
+)

@@ -9,8 +9,15 @@ from pathlib import Path
 import click
 import numpy as np
 
-from md_cli.generated import FORMATS, write_log, write_state
-from md_cli.options import component_option, device_option
+from md_cli.generated import write_log, write_state
+from md_cli.options import (
+    cleanup_option,
+    component_option,
+    device_option,
+    ema_option,
+    mesh_format_option,
+    precision_option,
+)
 from mdcore.errors import MdError
 from mdcore.fit.config import PRESETS
 from mdcore.fit.one_view import ORBIT_VIEWS
@@ -77,21 +84,16 @@ TILE = 256
 )
 @component_option("renderer")
 @device_option
-@click.option("--precision", type=click.Choice(["fp32", "bf16"]), default="fp32")
-@click.option("--format", "fmt", type=click.Choice(FORMATS), default="obj", show_default=True)
+@precision_option
+@mesh_format_option
 @click.option(
     "--refine/--no-refine",
     default=True,
     show_default=True,
     help="Regenerate the unknown offsets with the rounded SDFs held fixed.",
 )
-@click.option(
-    "--cleanup/--raw",
-    default=True,
-    show_default=True,
-    help="Remove small parts and Laplacian-smooth (lambda 0.25, 5 steps).",
-)
-@click.option("--ema/--no-ema", default=True, show_default=True, help="EMA or raw weights.")
+@cleanup_option
+@ema_option
 def command(
     run,
     out,

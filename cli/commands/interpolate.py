@@ -6,8 +6,14 @@ from pathlib import Path
 
 import click
 
-from md_cli.generated import FORMATS, write_log, write_state
-from md_cli.options import device_option
+from md_cli.generated import write_log, write_state
+from md_cli.options import (
+    cleanup_option,
+    device_option,
+    ema_option,
+    mesh_format_option,
+    precision_option,
+)
 from mdcore.errors import MdError
 
 #: the strip's camera: md complete's view 1, a three-quarter view of the normalised shape
@@ -29,21 +35,16 @@ STRIP_TILE = 160
 @click.option("--frames", default=8, show_default=True, type=click.IntRange(2))
 @click.option("--steps", default=100, show_default=True, type=click.IntRange(1))
 @device_option
-@click.option("--precision", type=click.Choice(["fp32", "bf16"]), default="fp32")
-@click.option("--format", "fmt", type=click.Choice(FORMATS), default="obj", show_default=True)
+@precision_option
+@mesh_format_option
 @click.option(
     "--refine/--no-refine",
     default=True,
     show_default=True,
     help="Regenerate the offsets with the rounded SDFs held fixed.",
 )
-@click.option(
-    "--cleanup/--raw",
-    default=True,
-    show_default=True,
-    help="Remove small parts and Laplacian-smooth (lambda 0.25, 5 steps).",
-)
-@click.option("--ema/--no-ema", default=True, show_default=True, help="EMA or raw weights.")
+@cleanup_option
+@ema_option
 def command(run, out, seeds, frames, steps, device, precision, fmt, refine, cleanup, ema) -> None:
     """Interpolate between the shapes of two seeds with a trained RUN (a folder md train
     wrote): DDIM with eta 0 from the spherical interpolation (slerp) of the two seeds'

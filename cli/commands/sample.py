@@ -9,10 +9,15 @@ from pathlib import Path
 
 import click
 
-from md_cli.options import component_option, device_option
+from md_cli.options import (
+    cleanup_option,
+    component_option,
+    device_option,
+    ema_option,
+    mesh_format_option,
+    precision_option,
+)
 from mdcore.errors import MdError
-
-FORMATS = ("obj", "ply", "glb")
 
 
 @dataclass(frozen=True)
@@ -35,21 +40,16 @@ class Source:
 @click.option("--seed", default=0, show_default=True, type=click.IntRange(0))
 @click.option("--batch", default=8, show_default=True, type=click.IntRange(1))
 @device_option
-@click.option("--precision", type=click.Choice(["fp32", "bf16"]), default="fp32")
-@click.option("--format", "fmt", type=click.Choice(FORMATS), default="obj", show_default=True)
+@precision_option
+@mesh_format_option
 @click.option(
     "--refine/--no-refine",
     default=True,
     show_default=True,
     help="Regenerate the offsets with the rounded SDFs held fixed.",
 )
-@click.option(
-    "--cleanup/--raw",
-    default=True,
-    show_default=True,
-    help="Remove small parts and Laplacian-smooth (lambda 0.25, 5 steps).",
-)
-@click.option("--ema/--no-ema", default=True, show_default=True, help="EMA or raw weights.")
+@cleanup_option
+@ema_option
 @click.option("--preview/--no-preview", default=True, show_default=True)
 def command(
     run,
