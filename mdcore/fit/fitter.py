@@ -19,7 +19,9 @@ import torch
 import torch.nn.functional as F
 
 from mdcore.errors import MdError
+from mdcore.fit.carving import sign_loss, view_signs
 from mdcore.fit.config import FitConfig
+from mdcore.fit.smoothness import normal_smoothness
 from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.surface_points import (
     chamfer,
@@ -277,6 +279,7 @@ class Fitter:
         optimise_sdf: bool,
         generator: torch.Generator,
         bank,
+        signs: torch.Tensor,
         on_step: Callable[[], None] | None,
     ) -> dict[str, float]:
         c = self.config
@@ -298,11 +301,15 @@ class Fitter:
                 break
             terms = self._losses(meshes, targets, bank, pick, generator)
             loss = sum(weights[name] * term for name, term in terms.items())
+            if not optimise_sdf and c.w_normal > 0:
+                terms["normal"] = sum(normal_smoothness(m) for m in meshes)
+                loss = loss + c.w_normal * terms["normal"]
             if optimise_sdf:
                 w0, w1 = c.sdf_reg
                 weight = w0 + (w1 - w0) * min(1.0, step / max(1, c.sdf_reg_steps - 1))
                 terms["sdf_reg"] = sdf_edge_regulariser(self.grid, sdf)
-                loss = loss + weight * terms["sdf_reg"]
+                terms["sign"] = sign_loss(sdf, signs)
+                loss = loss + weight * terms["sdf_reg"] + c.w_sign * terms["sign"]
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
@@ -325,12 +332,16 @@ class Fitter:
         deform = torch.zeros(len(targets), self.grid.num_verts, 3, device=self.device)
         deform.requires_grad_(c.offsets_in_pass1)
         bank = self._view_bank(targets, generator)
-        losses = self._run_pass(sdf, deform, targets, c.iters_sdf, True, generator, bank, on_step)
+        with torch.no_grad():
+            signs = view_signs(self.verts, bank, self.grid.spacing)
+        losses = self._run_pass(
+            sdf, deform, targets, c.iters_sdf, True, generator, bank, signs, on_step
+        )
         deform.requires_grad_(True)
         with torch.no_grad():
             signs = torch.where(sdf > 0, 1.0, -1.0)
         losses = self._run_pass(
-            signs, deform, targets, c.iters_offsets, False, generator, bank, on_step
+            signs, deform, targets, c.iters_offsets, False, generator, bank, signs, on_step
         )
         with torch.no_grad():
             deform = torch.where(surface_vertices(self.grid, signs)[..., None], deform, 0.0)

@@ -331,3 +331,21 @@ def test_fitting_four_times_longer_is_not_worse():
         results = fit.fit([make_target(m, config, torch.device("cpu")) for m in chairs])
         chamfers[iters] = sum(r.chamfer for r in results) / len(results)
     assert chamfers[640] <= 1.1 * chamfers[160], chamfers
+
+
+def test_random_init_reaches_the_winding_init_chamfer():
+    # From random signs the image and chamfer terms alone left about half the far vertices
+    # inside: chamfer 2e-2 against 3e-4 at R=16 (docs/fitting.md). The views' signs
+    # (mdcore.fit.carving) reach them.
+    from mdcore.fit.fitter import make_fitter
+    from mdcore.geometry.procedural import make_instance
+
+    grid = get("grid", "bcc")(resolution=16)
+    chairs = [Mesh.from_trimesh(make_instance("chair", 0, i)[0]) for i in (0, 1)]
+    chamfers = {}
+    for init in ("winding", "random"):
+        config = fit_config("default", init=init, eval_points=8000)
+        fit = make_fitter(grid, config, torch.device("cpu"), renderer="torch")
+        results = fit.fit([make_target(m, config, torch.device("cpu")) for m in chairs])
+        chamfers[init] = sum(r.chamfer for r in results) / len(results)
+    assert chamfers["random"] <= 2 * chamfers["winding"], chamfers
