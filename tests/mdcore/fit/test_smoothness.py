@@ -44,7 +44,9 @@ def test_a_flat_grid_is_zero_and_a_bump_raises_it_with_a_gradient_that_flattens_
     n = 5  # a 5 x 5 grid of points in z = 0, two triangles a cell
     xs, ys = torch.meshgrid(torch.linspace(-1, 1, n), torch.linspace(-1, 1, n), indexing="ij")
     points = torch.stack([xs, ys, torch.zeros_like(xs)], dim=-1).reshape(-1, 3).double()
-    cells = [(i * n + j, (i + 1) * n + j, i * n + j + 1) for i in range(n - 1) for j in range(n - 1)]
+    cells = [
+        (i * n + j, (i + 1) * n + j, i * n + j + 1) for i in range(n - 1) for j in range(n - 1)
+    ]
     faces = [f for a, b, c in cells for f in ((a, b, c), (b, b + 1, c))]
     flat = Mesh(points, torch.tensor(faces))
     assert float(normal_smoothness(flat)) == pytest.approx(0.0, abs=1e-12)
