@@ -31,8 +31,6 @@ class FitConfig:
     # holds each SDF to the sign the views give it (mdcore.fit.carving): without it, signs
     # that no rendered surface change reveals never move, and --init random stalls
     w_sign: float = 1.0
-    # pass 2: the angle between adjacent faces' normals (mdcore.fit.smoothness)
-    w_normal: float = 0.0
     # The SDF edge regulariser's weight falls from sdf_reg[0] to sdf_reg[1] over the first
     # sdf_reg_steps steps of pass 1 and stays at sdf_reg[1]: tied to the pass length, a long
     # pass spent long at the high weight, which erodes thin parts (docs/fitting.md).

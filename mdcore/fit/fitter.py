@@ -21,7 +21,6 @@ import torch.nn.functional as F
 from mdcore.errors import MdError
 from mdcore.fit.carving import sign_loss, view_signs
 from mdcore.fit.config import FitConfig
-from mdcore.fit.smoothness import normal_smoothness
 from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.surface_points import (
     chamfer,
@@ -301,9 +300,6 @@ class Fitter:
                 break
             terms = self._losses(meshes, targets, bank, pick, generator)
             loss = sum(weights[name] * term for name, term in terms.items())
-            if not optimise_sdf and c.w_normal > 0:
-                terms["normal"] = sum(normal_smoothness(m) for m in meshes)
-                loss = loss + c.w_normal * terms["normal"]
             if optimise_sdf:
                 w0, w1 = c.sdf_reg
                 weight = w0 + (w1 - w0) * min(1.0, step / max(1, c.sdf_reg_steps - 1))
