@@ -1,4 +1,4 @@
-"""The distribution installs exactly the four import packages of docs/architecture.md."""
+"""The distribution installs exactly the five import packages of docs/architecture.md."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import zipfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-SOURCES = ("pyproject.toml", "README.md", "mdcore", "plugins", "cli", "exporters")
+SOURCES = ("pyproject.toml", "README.md", "mdcore", "plugins", "cli", "exporters", "models")
 
 
-def test_wheel_holds_only_the_four_packages(tmp_path):
+def test_wheel_holds_only_the_five_packages_and_the_bundled_model(tmp_path):
     # Build from a copy: setuptools leaves a build/ folder beside the sources it builds.
     source = tmp_path / "src"
     source.mkdir()
@@ -43,18 +43,24 @@ def test_wheel_holds_only_the_four_packages(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     top = {name.split("/", 1)[0] for name in names}
     packages = {t for t in top if not t.endswith(".dist-info")}
-    assert packages == {"mdcore", "md_plugins", "md_cli", "md_exporters"}
+    assert packages == {"mdcore", "md_plugins", "md_cli", "md_exporters", "md_models"}
     assert "md_plugins/__init__.py" in names and "md_cli/main.py" in names
     mapped = {
         "mdcore": "mdcore",
         "plugins": "md_plugins",
         "cli": "md_cli",
         "exporters": "md_exporters",
+        "models": "md_models",
     }
     for folder, package in mapped.items():
         for init in (REPO / folder).rglob("__init__.py"):
             inside = init.relative_to(REPO / folder).as_posix()
             assert f"{package}/{inside}" in names, f"the wheel lacks {package}/{inside}"
+    from md_models import NAME, ONNX_FILES, RUN_FILES
+
+    for name in RUN_FILES + ONNX_FILES:  # the bundled model travels with an install
+        assert f"md_models/{NAME}/{name}" in names
+    assert "md_models/recipe.sh" not in names
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry_points).decode()
     assert "md = md_cli.main:main" in text

@@ -1,5 +1,5 @@
-"""``md demo``: procedural chairs fitted to grids in seconds, or the whole pipeline from
-scratch (shapes, fit, train, sample, eval).
+"""``md demo``: chairs sampled from the bundled model in a minute or two on a CPU, or the
+whole pipeline from scratch (shapes, fit, train, sample, eval).
 
 Both are scripts of md's own verbs, run as the command line runs them, so what the demo
 prints is what a user of those verbs sees.
@@ -29,15 +29,13 @@ def _md(verb: str, *args: object, **options: object) -> None:
 
 @click.command("demo")
 @click.option("--out", "-o", default="demo-out", show_default=True, type=click.Path(path_type=Path))
-@click.option(
-    "--n", "count", default=4, show_default=True, type=click.IntRange(1), help="Shapes shown."
-)
+@click.option("--n", "count", default=8, show_default=True, type=click.IntRange(1))
 @click.option(
     "--steps",
     default=30,
     show_default=True,
     type=click.IntRange(1),
-    help="--from-scratch: DDIM steps (refinement runs as many again).",
+    help="DDIM steps (refinement runs as many again).",
 )
 @click.option("--seed", default=0, show_default=True, type=click.IntRange(0))
 @click.option(
@@ -74,9 +72,9 @@ def command(
     train_steps: int,
     device,
 ) -> None:
-    """Make N procedural chairs (OUT/shapes), fit a tet grid to each at R=32 (OUT/grids,
-    with OUT/grids/preview.png: each source above its fitted grid's mesh) and extract the
-    grids' meshes (OUT/meshes).
+    """Sample N chairs from the bundled model (docs/model-card.md) into OUT, about a minute
+    on a laptop CPU: meshes, grid records, OUT/samples.jsonl and OUT/preview.png, as md
+    sample writes them.
 
     With --from-scratch, run every stage small instead: procedural shapes (OUT/shapes, a
     quarter held out in OUT/test), grids fitted at --res (OUT/grids), a tiny U-Net
@@ -86,7 +84,7 @@ def command(
     \b
     Example:
       md demo
-      md demo --n 8 --out chairs
+      md demo --n 4 --steps 50 --out chairs
       md demo --from-scratch --out scratch
       md demo --from-scratch --family mug --shapes 12 --train-steps 200 --out mugs
     """
@@ -95,19 +93,11 @@ def command(
         scratch = Scratch(family, shapes, res, train_steps)
         _from_scratch(out, count, steps, seed, scratch, device)
     else:
-        _fit_tour(out, count, seed, device)
+        _md("sample", n=count, steps=steps, seed=seed, batch=count, device=device, out=out)
+        click.echo(
+            f"demo: {count} chairs from the bundled model in {out}, preview {out}/preview.png"
+        )
     click.echo(f"demo done in {time.perf_counter() - began:.0f} s")
-
-
-def _fit_tour(out: Path, count: int, seed: int, device) -> None:
-    _md("shapes", family="chair", n=count, seed=seed, test_fraction=0, out=out / "shapes")
-    _md("fit", out / "shapes", out=out / "grids", res=32, preset="fast", batch=count, device=device)
-    for record in sorted((out / "grids").glob("*.safetensors")):
-        _md("extract", record, output=out / "meshes" / f"{record.stem}.obj")
-    click.echo(
-        f"demo: {count} chairs in {out / 'shapes'}, their grids in {out / 'grids'}, the "
-        f"grids' meshes in {out / 'meshes'}; preview {out / 'grids' / 'preview.png'}"
-    )
 
 
 @dataclass(frozen=True)

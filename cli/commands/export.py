@@ -6,15 +6,18 @@ from pathlib import Path
 
 import click
 
+from mdcore.errors import MdError
+
 
 @click.command("export")
-@click.argument("run", type=click.Path(path_type=Path))
+@click.argument("run", required=False, type=click.Path(path_type=Path))
 @click.option("--output", "-o", required=True, type=click.Path(path_type=Path), help="model.onnx")
 @click.option("--opset", default=18, show_default=True, type=click.IntRange(17, 23))
 @click.option("--ema/--no-ema", default=True, show_default=True, help="EMA or raw weights.")
 @click.option("--dtype", type=click.Choice(["fp32", "fp16"]), default="fp32", show_default=True)
-def command(run: Path, output: Path, opset: int, ema: bool, dtype: str) -> None:
-    """Export the denoiser of RUN to ONNX and check it against torch with onnxruntime.
+def command(run: Path | None, output: Path, opset: int, ema: bool, dtype: str) -> None:
+    """Export the denoiser of RUN to ONNX and check it against torch with onnxruntime;
+    without RUN, the bundled chair model (docs/model-card.md; md_models holds its export too).
 
     The graph takes x [B, V, 4] float32 and t [B] int64 and returns eps; B is symbolic.
     model.json beside it holds the grid, schedule and parity figures that the torch-free
@@ -29,6 +32,15 @@ def command(run: Path, output: Path, opset: int, ema: bool, dtype: str) -> None:
       python -m md_exporters.runtime chairs.onnx --n 4 --out samples
     """
     from md_exporters.export import export_onnx
+
+    if run is None:
+        from md_models import bundled_run
+
+        if not ema:
+            raise MdError(
+                "the bundled model ships its EMA weights only; drop --no-ema or give a RUN"
+            )
+        run = bundled_run()
 
     meta, parity = export_onnx(run, output, opset=opset, ema=ema, dtype=dtype)
     figures = ", ".join(f"batch {p.batch} {p.max_rel_error:.1e}" for p in parity)

@@ -31,7 +31,7 @@ class Source:
 
 
 @click.command("sample")
-@click.argument("run", type=click.Path(path_type=Path))
+@click.argument("run", required=False, type=click.Path(path_type=Path))
 @click.option("--out", "-o", required=True, type=click.Path(path_type=Path), help="Output folder.")
 @click.option("--n", "count", default=16, show_default=True, type=click.IntRange(1))
 @component_option("sampler")
@@ -69,7 +69,7 @@ def command(
     preview,
 ) -> None:
     """Sample N shapes from a trained RUN (a folder md train wrote, or a model.onnx that md
-    export wrote).
+    export wrote); without RUN, from the bundled chair model (docs/model-card.md).
 
     Writes OUT/sample_XXXX.<format> (one mesh per sample), OUT/sample_XXXX.safetensors (the
     grid state, readable by md extract), OUT/preview.png and OUT/samples.jsonl (seed,
@@ -83,6 +83,7 @@ def command(
 
     \b
     Example:
+      md sample --n 8 --out chairs
       md sample runs/chairs --n 16 --out samples
       md sample runs/chairs --n 64 --sampler ddpm --steps 1000 --batch 32 --device cuda -o s
       md sample chairs.onnx --n 4 --steps 50 --out samples
@@ -94,6 +95,14 @@ def command(
 
     if out.exists() and not out.is_dir():
         raise MdError(f"--out {out} is a file; give a folder")
+    if run is None:
+        from md_models import bundled_run
+
+        if not ema:
+            raise MdError(
+                "the bundled model ships its EMA weights only; drop --no-ema or give a RUN"
+            )
+        run = bundled_run()
     from mdcore import registry
 
     sampler = registry.pick("sampler", sampler, device)

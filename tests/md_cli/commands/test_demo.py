@@ -1,4 +1,4 @@
-"""``md demo``: chairs fitted in seconds, and the whole pipeline from scratch."""
+"""``md demo``: the bundled model's chairs, and the whole pipeline from scratch."""
 
 from __future__ import annotations
 
@@ -21,20 +21,22 @@ def invoke(*args):
     return CliRunner().invoke(build_cli(), [str(a) for a in args], catch_exceptions=False)
 
 
-def test_demo_fits_chairs_and_extracts_their_grids(tmp_path):
-    out = tmp_path / "demo"
-    result = invoke("demo", "--n", 2, "--device", "cpu", "--out", out)
-    assert result.exit_code == 0, result.output
-    manifest = [json.loads(x) for x in (out / "grids" / "manifest.jsonl").read_text().splitlines()]
-    assert [m["status"] for m in manifest] == ["ok", "ok"]
-    for entry in manifest:
-        # fitted, not just initialised: far closer than the zero-offset grid, and close to
-        # the source (chairs at R=32 fit to about 8e-5)
-        assert entry["chamfer"] < 0.5 * entry["chamfer_unfitted"] and entry["chamfer"] < 5e-4
-    for name in ("chair_0000", "chair_0001"):
-        assert len(load_trimesh(out / "meshes" / f"{name}.obj").faces) > 500
-    width, height = png_size(out / "grids" / "preview.png")
-    assert width > 100 and height > 100
+def test_demo_samples_the_bundled_model_as_md_sample_does(tmp_path):
+    demo = invoke("demo", "--n", 2, "--steps", 3, "--device", "cpu", "--out", tmp_path / "demo")
+    assert demo.exit_code == 0, demo.output
+    assert f"2 chairs from the bundled model in {tmp_path / 'demo'}" in demo.output
+    same = invoke("sample", "--n", 2, "--steps", 3, "--batch", 2, "--device", "cpu",
+                  "--out", tmp_path / "sample")  # fmt: skip
+    assert same.exit_code == 0, same.output
+    lines = [json.loads(x) for x in (tmp_path / "demo" / "samples.jsonl").read_text().splitlines()]
+    assert [line["seed"] for line in lines] == [0, 1]
+    for line in lines:
+        name = f"sample_{line['index']:04d}.obj"
+        demo_mesh = (tmp_path / "demo" / name).read_bytes()
+        assert demo_mesh == (tmp_path / "sample" / name).read_bytes()
+        assert len(load_trimesh(tmp_path / "demo" / name).faces) == line["faces"] > 0
+    width, height = png_size(tmp_path / "demo" / "preview.png")
+    assert width >= 4 * 160 and height >= 160  # four views of each shown sample
 
 
 def test_demo_from_scratch_runs_every_stage_and_prints_the_eval_table(tmp_path):
