@@ -10,7 +10,7 @@ import torch
 
 from mdcore import get
 from mdcore.records.manifest import Manifest
-from mdcore.records.record import GridRecord, save_record
+from mdcore.records.record import GridRecord, load_record, save_record
 
 
 def synthetic_dataset(folder: Path, *, resolution: int = 8, n: int = 4, seed: int = 0) -> Path:
@@ -46,3 +46,9 @@ def train_tiny(data: Path, run: Path, *, denoiser: str = "unet3d", steps: int = 
     train(GridDataset.load(data), run, denoiser=denoiser, preset="tiny", options=options)
     assert json.loads((run / "config.json").read_text())["step"] == steps
     return run
+
+
+def record_state(path: Path) -> torch.Tensor:
+    """[V, 4] (sdf, offsets) of the grid record at ``path``."""
+    record = load_record(path)
+    return torch.cat([record.sdf[:, None], record.deform], 1)

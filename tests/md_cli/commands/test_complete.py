@@ -14,7 +14,7 @@ from click.testing import CliRunner
 
 from md_cli.main import build_cli
 from mdcore.fit.one_view import ViewCamera
-from mdcore.records.record import load_record
+from tests.runs import record_state as state
 
 FAST = ("--n", "2", "--steps", "3", "--fit-preset", "fast", "--device", "cpu")
 
@@ -35,11 +35,6 @@ def complete(cli, run, out, *args, code: int = 0):
     result = CliRunner().invoke(cli, ["complete", str(run), "--out", str(out), *args])
     assert result.exit_code == code, result.output
     return result
-
-
-def state(path) -> torch.Tensor:
-    record = load_record(path)
-    return torch.cat([record.sdf[:, None], record.deform], 1)
 
 
 @pytest.fixture(scope="module")

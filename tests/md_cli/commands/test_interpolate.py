@@ -9,7 +9,7 @@ import torch
 from click.testing import CliRunner
 
 from md_cli.main import build_cli
-from mdcore.records.record import load_record
+from tests.runs import record_state as state
 
 
 @pytest.fixture(scope="module")
@@ -21,11 +21,6 @@ def invoke(cli, *args: str, code: int = 0):
     result = CliRunner().invoke(cli, [*args, "--device", "cpu"])
     assert result.exit_code == code, result.output
     return result
-
-
-def state(path) -> torch.Tensor:
-    record = load_record(path)
-    return torch.cat([record.sdf[:, None], record.deform], 1)
 
 
 def test_interpolate_ends_at_the_md_sample_shapes_of_the_seeds(cli, tiny_unet_run, tmp_path):
