@@ -41,7 +41,7 @@ def _md(verb: str, *args: object, **options: object) -> None:
 @click.option(
     "--from-scratch",
     is_flag=True,
-    help="Make shapes, fit, train, sample and evaluate, all small, on this machine.",
+    help="Make shapes, fit, train, sample and evaluate, all small (about 3 min on 2 cores).",
 )
 @click.option("--family", default="chair", show_default=True, help="--from-scratch: shapes.")
 @click.option(
