@@ -275,13 +275,15 @@ class Fitter:
         deform: torch.Tensor,
         targets: Sequence[Target],
         iters: int,
-        optimise_sdf: bool,
         generator: torch.Generator,
         bank,
-        signs: torch.Tensor,
+        view_sign: torch.Tensor | None,
         on_step: Callable[[], None] | None,
     ) -> dict[str, float]:
+        """``iters`` steps on ``sdf`` and ``deform`` (pass 1), or on ``deform`` alone with
+        ``view_sign`` None (pass 2: the SDFs frozen)."""
         c = self.config
+        optimise_sdf = view_sign is not None
         groups = []
         if not optimise_sdf or c.offsets_in_pass1:
             groups.append({"params": [deform], "lr": c.lr_deform})
@@ -304,7 +306,7 @@ class Fitter:
                 w0, w1 = c.sdf_reg
                 weight = w0 + (w1 - w0) * min(1.0, step / max(1, c.sdf_reg_steps - 1))
                 terms["sdf_reg"] = sdf_edge_regulariser(self.grid, sdf)
-                terms["sign"] = sign_loss(sdf, signs)
+                terms["sign"] = sign_loss(sdf, view_sign)
                 loss = loss + weight * terms["sdf_reg"] + c.w_sign * terms["sign"]
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
@@ -329,15 +331,15 @@ class Fitter:
         deform.requires_grad_(c.offsets_in_pass1)
         bank = self._view_bank(targets, generator)
         with torch.no_grad():
-            signs = view_signs(self.verts, bank, self.grid.spacing)
+            view_sign = view_signs(self.verts, bank, self.grid.spacing)
         losses = self._run_pass(
-            sdf, deform, targets, c.iters_sdf, True, generator, bank, signs, on_step
+            sdf, deform, targets, c.iters_sdf, generator, bank, view_sign, on_step
         )
         deform.requires_grad_(True)
         with torch.no_grad():
             signs = torch.where(sdf > 0, 1.0, -1.0)
         losses = self._run_pass(
-            signs, deform, targets, c.iters_offsets, False, generator, bank, signs, on_step
+            signs, deform, targets, c.iters_offsets, generator, bank, None, on_step
         )
         with torch.no_grad():
             deform = torch.where(surface_vertices(self.grid, signs)[..., None], deform, 0.0)
