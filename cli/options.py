@@ -76,6 +76,18 @@ cleanup_option = click.option(
     show_default=True,
     help="Remove small parts and Laplacian-smooth (lambda 0.25, 5 steps).",
 )
+
+
+def refine_option(what: str = "the offsets"):
+    """``--refine/--no-refine``: regenerate ``what`` with the rounded SDFs held fixed."""
+    return click.option(
+        "--refine/--no-refine",
+        default=True,
+        show_default=True,
+        help=f"Regenerate {what} with the rounded SDFs held fixed.",
+    )
+
+
 ema_option = click.option(
     "--ema/--no-ema", default=True, show_default=True, help="EMA or raw weights."
 )

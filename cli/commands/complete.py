@@ -17,6 +17,7 @@ from md_cli.options import (
     ema_option,
     mesh_format_option,
     precision_option,
+    refine_option,
 )
 from mdcore.errors import MdError
 from mdcore.fit.config import PRESETS
@@ -86,12 +87,7 @@ TILE = 256
 @device_option
 @precision_option
 @mesh_format_option
-@click.option(
-    "--refine/--no-refine",
-    default=True,
-    show_default=True,
-    help="Regenerate the unknown offsets with the rounded SDFs held fixed.",
-)
+@refine_option("the unknown offsets")
 @cleanup_option
 @ema_option
 def command(

@@ -13,6 +13,7 @@ from md_cli.options import (
     ema_option,
     mesh_format_option,
     precision_option,
+    refine_option,
 )
 from mdcore.errors import MdError
 
@@ -37,12 +38,7 @@ STRIP_TILE = 160
 @device_option
 @precision_option
 @mesh_format_option
-@click.option(
-    "--refine/--no-refine",
-    default=True,
-    show_default=True,
-    help="Regenerate the offsets with the rounded SDFs held fixed.",
-)
+@refine_option()
 @cleanup_option
 @ema_option
 def command(run, out, seeds, frames, steps, device, precision, fmt, refine, cleanup, ema) -> None:

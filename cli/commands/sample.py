@@ -16,6 +16,7 @@ from md_cli.options import (
     ema_option,
     mesh_format_option,
     precision_option,
+    refine_option,
 )
 from mdcore.errors import MdError
 
@@ -42,12 +43,7 @@ class Source:
 @device_option
 @precision_option
 @mesh_format_option
-@click.option(
-    "--refine/--no-refine",
-    default=True,
-    show_default=True,
-    help="Regenerate the offsets with the rounded SDFs held fixed.",
-)
+@refine_option()
 @cleanup_option
 @ema_option
 @click.option("--preview/--no-preview", default=True, show_default=True)
