@@ -52,3 +52,21 @@ def record_state(path: Path) -> torch.Tensor:
     """[V, 4] (sdf, offsets) of the grid record at ``path``."""
     record = load_record(path)
     return torch.cat([record.sdf[:, None], record.deform], 1)
+
+
+def sample_run(run: Path, n: int, config, condition=None) -> list:
+    """``n`` samples of the run's EMA network on the CPU (mdcore.diffusion.sampling.sample)."""
+    from mdcore.diffusion.sampling import sample
+    from mdcore.train.checkpoint import load_checkpoint
+
+    checkpoint = load_checkpoint(run, "cpu")
+    return sample(
+        checkpoint.model,
+        checkpoint.grid,
+        checkpoint.schedule,
+        n,
+        config,
+        deform_scale=checkpoint.config.deform_scale,
+        device=torch.device("cpu"),
+        condition=condition,
+    )

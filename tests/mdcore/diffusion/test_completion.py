@@ -8,12 +8,13 @@ import trimesh
 
 from mdcore import get
 from mdcore.diffusion.completion import TOLERANCE_STEPS, known_vertices, view_condition
-from mdcore.diffusion.sampling import Condition, SampleConfig, sample
+from mdcore.diffusion.sampling import Condition, SampleConfig
 from mdcore.fit.fitter import FitResult
 from mdcore.fit.one_view import ViewCamera, render_view
 from mdcore.geometry.mesh import Mesh
 from mdcore.render.backend import make_renderer
 from mdcore.train.checkpoint import load_checkpoint
+from tests.runs import sample_run
 
 GRID = get("grid", "bcc")(resolution=16)
 FACE_Z = 0.25  # the box's face towards the camera
@@ -65,18 +66,7 @@ def test_the_condition_holds_the_fit_state_at_the_known_vertices():
 
 
 def complete(run, condition: Condition, n: int = 3, **options):
-    checkpoint = load_checkpoint(run, "cpu")
-    config = SampleConfig(steps=4, batch=2, cleanup=None, **options)
-    return sample(
-        checkpoint.model,
-        checkpoint.grid,
-        checkpoint.schedule,
-        n,
-        config,
-        deform_scale=checkpoint.config.deform_scale,
-        device=torch.device("cpu"),
-        condition=condition,
-    )
+    return sample_run(run, n, SampleConfig(steps=4, batch=2, cleanup=None, **options), condition)
 
 
 def tiny_condition(run, free_last: int = 0) -> Condition:

@@ -9,9 +9,10 @@ import torch
 
 from mdcore.diffusion.generation import seeded_noise
 from mdcore.diffusion.interpolation import frame_noises, interpolate
-from mdcore.diffusion.sampling import SampleConfig, sample
+from mdcore.diffusion.sampling import SampleConfig
 from mdcore.errors import MdError
 from mdcore.train.checkpoint import load_checkpoint
+from tests.runs import sample_run
 
 SEEDS = (3, 5)
 
@@ -31,17 +32,7 @@ def run_frames(run, frames: int, **options):
 
 
 def plain_sample(run, seed: int):
-    checkpoint = load_checkpoint(run, "cpu")
-    config = SampleConfig(steps=4, cleanup=None, seed=seed)
-    (s,) = sample(
-        checkpoint.model,
-        checkpoint.grid,
-        checkpoint.schedule,
-        1,
-        config,
-        deform_scale=checkpoint.config.deform_scale,
-        device=torch.device("cpu"),
-    )
+    (s,) = sample_run(run, 1, SampleConfig(steps=4, cleanup=None, seed=seed))
     return s
 
 
