@@ -5,7 +5,7 @@
 # Usage: bash docs/benchmarks/gpu_session.sh [sections...]  (default: all; see below)
 set -uo pipefail
 source docs/benchmarks/gpu_env.sh
-sections=${*:-"tests peak probe train sample compile fit"}
+sections=${*:-"tests peak probe train sample compile fit quality"}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 has() { [[ " $sections " == *" $1 "* ]]; }
 if has tests; then
@@ -45,13 +45,25 @@ PY
         --precision bf16 --device cuda
   fi
   if has compile; then
-    echo "## compiled"
+    echo "## compiled (recompilations logged to \$OUT/compile.log)"
+    export TORCH_LOGS=recompiles
     md bench train --denoiser unet3d --preset paper --res 64 --batch 4 --precision bf16 \
-        --compile --steps 10 --warmup 8 --device cuda
+        --compile --steps 10 --warmup 8 --device cuda 2>>"${OUT:-/tmp}/compile.log"
     md bench sample --res 64 --preset paper --sampler ddim --steps 100 --batch 16 \
-        --precision bf16 --compile --device cuda
+        --precision bf16 --compile --device cuda 2>>"${OUT:-/tmp}/compile.log"
+    unset TORCH_LOGS
+    echo "recompilations: $(grep -c -i recompil "${OUT:-/tmp}/compile.log")"
   fi
   if has fit; then
-    echo "## fit, batched, 20 chairs"; md bench fit --res 64 --n 20 --batch 20 --device cuda
+    echo "## fit, single and batched"
+    md bench fit --res 64 --n 4 --batch 1 --points 10000 --device cuda
+    md bench fit --res 64 --n 32 --batch 32 --points 10000 --device cuda
+  fi
+  if has quality; then
+    echo "## fit quality (#14): default preset, 20 chairs, batch 20; --iters sweep"
+    md bench fit --res 64 --n 20 --batch 20 --iters 160 640 --points 10000 --device cuda
+    echo "## paper preset (random init), 4 chairs, batch 4"
+    timeout 240 python3 -m md_cli.main bench fit --res 64 --n 4 --batch 4 --preset paper \
+        --points 10000 --device cuda
   fi
 } 2>/dev/null | tee "${OUT:-/tmp}/tables.txt"
