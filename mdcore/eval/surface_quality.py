@@ -12,6 +12,10 @@ each), both ways:
   ``tau`` of the reference surface) and recall (the share of the reference's samples within
   ``tau`` of the mesh); ``tau`` defaults to 1% of the reference's bounding-box diagonal.
 
+The reference is sampled on the boundary of the solid it encloses
+(:func:`~mdcore.geometry.surface_points.boundary_samples`): faces that overlapping parts
+leave inside it are no surface a fit could have.
+
 "The nearest point of a surface" (for the normals and the F-score) is looked up among
 ``DENSE`` times as many samples of it: at 30k samples the spacing of one cloud (~0.007 on a
 chair) is close to tau itself, so sample-to-sample distances would count a perfect fit as
@@ -25,7 +29,7 @@ from dataclasses import dataclass
 import torch
 
 from mdcore.geometry.mesh import Mesh
-from mdcore.geometry.surface_points import nearest, sample_surface_faces
+from mdcore.geometry.surface_points import boundary_samples, nearest, sample_surface_faces
 from mdcore.render.screen import face_normals
 
 #: F-score threshold as a fraction of the reference's bounding-box diagonal
@@ -61,16 +65,20 @@ def surface_quality(
     mesh: Mesh, reference: Mesh, *, points: int = 30_000, tau: float | None = None, seed: int = 0
 ) -> SurfaceQuality:
     """Compare ``mesh`` with ``reference`` on ``points`` samples of each (see the module)."""
-    generator = torch.Generator().manual_seed(seed)
-    mesh, reference = mesh.detach().to("cpu"), reference.detach().to("cpu")
+    device = reference.verts.device
+    generator = torch.Generator(device).manual_seed(seed)
+    mesh, reference = mesh.detach().to(device), reference.detach()
     if tau is None:
         extent = reference.verts.amax(0) - reference.verts.amin(0)
         tau = F_SCORE_FRACTION * float(extent.norm())
     if mesh.is_empty or reference.is_empty:
         return SurfaceQuality(float("inf"), 0.0, 0.0, tau)
     p, n_p = oriented_samples(mesh, points, generator)
-    q, n_q = oriented_samples(reference, points, generator)
-    dense_q, n_dq = oriented_samples(reference, DENSE * points, generator)
+    boundary, n_boundary = boundary_samples(
+        reference.verts, reference.faces, (DENSE + 1) * points, generator
+    )
+    q, dense_q = boundary[:points], boundary[points:]
+    n_q, n_dq = n_boundary[:points], n_boundary[points:]
     dense_p, n_dp = oriented_samples(mesh, DENSE * points, generator)
     chamfer = _nearest_of(p, q)[0].mean() + _nearest_of(q, p)[0].mean()
     to_q, at_q = _nearest_of(p, dense_q)

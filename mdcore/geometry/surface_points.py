@@ -10,6 +10,9 @@ from torch.nn.utils.rnn import pad_sequence
 
 from mdcore.geometry.mesh import Mesh
 
+#: draws of :func:`boundary_samples` before it repeats the samples it has
+BOUNDARY_ROUNDS = 8
+
 
 def sample_surface(
     verts: torch.Tensor, faces: torch.Tensor, n: int, generator: torch.Generator | None = None
@@ -42,6 +45,96 @@ def sample_surface_faces(
     return tri[:, 0] + u * (tri[:, 1] - tri[:, 0]) + v * (tri[:, 2] - tri[:, 0]), chosen
 
 
+def boundary_samples(
+    verts: torch.Tensor, faces: torch.Tensor, n: int, generator: torch.Generator | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``n`` points by area on the boundary of the solid a mesh encloses, with their faces'
+    unit normals: ``(points [n, 3], normals [n, 3])``; no gradient.
+
+    Meshes built from overlapping parts (a chair's leg pushed into its seat, most ShapeNet
+    models) have faces inside the solid, 7-9% of a procedural chair's area: nothing fitted to
+    the solid has a surface there, so a target or reference sampled on them pulls a fit
+    towards, and scores it against, surfaces it cannot have. A sample is dropped where the
+    generalised winding number is above 1/2 on both sides of its face (the solid on both
+    sides), whatever the face's winding. Only samples within the bounding box of another
+    connected part than their own are tested (a part without self-intersections has no
+    inside faces of its own), each at the cost of two winding numbers against every face.
+    """
+    if faces.shape[0] == 0:
+        return verts.new_zeros(n, 3), verts.new_zeros(n, 3)
+    step = 1e-4 * float((verts.amax(0) - verts.amin(0)).norm())
+    part, boxes = _part_boxes(verts, faces, step)
+    kept_points, kept_normals, count = [], [], 0
+    draw = n + n // 8
+    for _ in range(BOUNDARY_ROUNDS):
+        points, face = sample_surface_faces(verts, faces, draw, generator)
+        with torch.no_grad():
+            points = points.detach()
+            normals = _unit_normals(verts, faces[face])
+            tested = _in_other_part(points, part[face], boxes).nonzero()[:, 0]
+            p, n_p = points[tested], normals[tested]
+            sides = torch.cat([p + step * n_p, p - step * n_p])
+            inside = (winding_numbers(sides, verts, faces) > 0.5).reshape(2, -1)
+            keep = torch.ones(len(face), dtype=torch.bool, device=points.device)
+            keep[tested] = ~(inside[0] & inside[1])
+        kept_points.append(points[keep])
+        kept_normals.append(normals[keep])
+        count += int(keep.sum())
+        if count >= n:
+            break
+        # draw what is still missing at the share kept so far, with a margin
+        draw = max(64, int((n - count) * draw / max(1, int(keep.sum())) * 1.25))
+    if count == 0:  # no boundary found (a mesh of internal faces alone): keep every sample
+        points, face = sample_surface_faces(verts, faces, n, generator)
+        kept_points, kept_normals = [points.detach()], [_unit_normals(verts, faces[face])]
+    points, normals = torch.cat(kept_points), torch.cat(kept_normals)
+    repeat = -(-n // points.shape[0])
+    return points.repeat(repeat, 1)[:n], normals.repeat(repeat, 1)[:n]
+
+
+def _part_boxes(
+    verts: torch.Tensor, faces: torch.Tensor, margin: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The connected part of each face (faces joined by shared vertices), ``[F]``, and each
+    part's bounding box grown by ``margin``, ``[C, 2, 3]`` (min, max)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    f = faces.cpu().numpy()
+    pairs = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(verts),) * 2)
+    count, label = connected_components(graph, directed=False)
+    part = torch.as_tensor(label, device=faces.device)[faces[:, 0]]
+    corners = verts[faces].detach()  # [F, 3, 3]
+    index = part[:, None].expand(-1, 3)
+    low = corners.new_full((count, 3), torch.inf).scatter_reduce(0, index, corners.amin(1), "amin")
+    high = corners.new_full((count, 3), -torch.inf).scatter_reduce(
+        0, index, corners.amax(1), "amax"
+    )
+    return part, torch.stack([low - margin, high + margin], dim=1)
+
+
+def _in_other_part(
+    points: torch.Tensor, own: torch.Tensor, boxes: torch.Tensor, chunk: int = 2**22
+) -> torch.Tensor:
+    """[P] bool: whether each point lies in the box of a part other than its ``own``."""
+    per_block = max(1, chunk // max(1, boxes.shape[0]))
+    found = []
+    for start in range(0, points.shape[0], per_block):
+        p, mine = points[start : start + per_block, None], own[start : start + per_block]
+        inside = ((p >= boxes[:, 0]) & (p <= boxes[:, 1])).all(-1)  # [p, C]
+        inside[torch.arange(inside.shape[0], device=p.device), mine] = False
+        found.append(inside.any(1))
+    return torch.cat(found) if found else own.new_zeros(0, dtype=torch.bool)
+
+
+def _unit_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """[F, 3] unit normals of ``faces`` [F, 3], right-handed in their corner order."""
+    corners = verts[faces]
+    normals = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    return normals / normals.norm(dim=1, keepdim=True).clamp_min(1e-20)
+
+
 def sample_surfaces(
     meshes: Sequence[Mesh], n: int, generator: torch.Generator | None = None
 ) -> torch.Tensor:
@@ -49,9 +142,17 @@ def sample_surfaces(
 
     :returns: [B, n, 3]; rows of meshes without faces are zeros.
     """
+    return sample_oriented_surfaces(meshes, n, generator)[0]
+
+
+def sample_oriented_surfaces(
+    meshes: Sequence[Mesh], n: int, generator: torch.Generator | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`sample_surfaces` with the unit normal of each point's face, both
+    differentiable w.r.t. the vertices: ``(points [B, n, 3], normals [B, n, 3])``."""
     corners = pad_sequence([m.verts[m.faces] for m in meshes], batch_first=True)  # [B, F, 3, 3]
     if corners.shape[1] == 0:
-        return corners.new_zeros(len(meshes), n, 3)
+        return corners.new_zeros(len(meshes), n, 3), corners.new_zeros(len(meshes), n, 3)
     with torch.no_grad():
         areas = torch.linalg.cross(
             corners[:, :, 1] - corners[:, :, 0], corners[:, :, 2] - corners[:, :, 0]
@@ -65,8 +166,12 @@ def sample_surfaces(
         flip = (u + v) > 1
         u, v = torch.where(flip, 1 - u, u), torch.where(flip, 1 - v, v)
     tri = torch.gather(corners, 1, chosen[..., None, None].expand(-1, -1, 3, 3))
-    points = tri[:, :, 0] + u * (tri[:, :, 1] - tri[:, :, 0]) + v * (tri[:, :, 2] - tri[:, :, 0])
-    return points.masked_fill(empty[:, None, None], 0.0)
+    edge1, edge2 = tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0]
+    points = tri[:, :, 0] + u * edge1 + v * edge2
+    normals = torch.linalg.cross(edge1, edge2)
+    normals = normals / normals.norm(dim=-1, keepdim=True).clamp_min(1e-20)
+    blank = empty[:, None, None]
+    return points.masked_fill(blank, 0.0), normals.masked_fill(blank, 0.0)
 
 
 def nearest(query: torch.Tensor, points: torch.Tensor, block: int = 2**28) -> torch.Tensor:

@@ -7,6 +7,7 @@ import trimesh
 
 from mdcore.eval.surface_quality import DENSE, oriented_samples, surface_quality
 from mdcore.geometry.mesh import Mesh
+from mdcore.geometry.surface_points import boundary_samples
 
 
 def mesh_of(tm: trimesh.Trimesh) -> Mesh:
@@ -21,8 +22,11 @@ def brute_force(mesh, reference, points, tau, seed):
     """The same metrics by a full distance matrix in numpy, the samples drawn as md does."""
     generator = torch.Generator().manual_seed(seed)
     p, n_p = (a.numpy() for a in oriented_samples(mesh, points, generator))
-    q, n_q = (a.numpy() for a in oriented_samples(reference, points, generator))
-    dense_q, n_dq = (a.numpy() for a in oriented_samples(reference, DENSE * points, generator))
+    boundary, normals = (
+        a.numpy()
+        for a in boundary_samples(reference.verts, reference.faces, (DENSE + 1) * points, generator)
+    )
+    q, dense_q, n_q, n_dq = boundary[:points], boundary[points:], normals[:points], normals[points:]
     dense_p, n_dp = (a.numpy() for a in oriented_samples(mesh, DENSE * points, generator))
 
     def squared(a, b):
@@ -79,3 +83,16 @@ def test_an_empty_mesh_scores_nothing():
     empty = Mesh(torch.zeros(0, 3, dtype=torch.float64), torch.zeros(0, 3, dtype=torch.int64))
     quality = surface_quality(empty, CUBE)
     assert (quality.chamfer, quality.normal_consistency, quality.f_score) == (np.inf, 0.0, 0.0)
+
+
+def test_faces_inside_the_reference_solid_are_not_scored():
+    # a cube with a smaller cube inside it: the inner faces bound no surface of the solid,
+    # so the outer cube alone scores as a perfect fit of it
+    inner = trimesh.creation.box((0.5, 0.5, 0.5))
+    soup = mesh_of(trimesh.util.concatenate([trimesh.creation.box((1.0, 1.0, 1.0)), inner]))
+    quality = surface_quality(CUBE, soup, points=20000)
+    assert quality.normal_consistency > 0.99
+    assert quality.f_score == 1.0
+    assert quality.chamfer < 1e-3
+    # the inner cube is a fifth of the soup's area: scored, it would cost that share of F
+    assert surface_quality(soup, CUBE, points=20000).f_score < 0.95

@@ -125,3 +125,41 @@ def test_batched_sampling_keeps_each_mesh_apart():
 def test_winding_numbers_of_no_points_is_empty():
     verts = torch.eye(3)
     assert winding_numbers(torch.zeros(0, 3), verts, torch.tensor([[0, 1, 2]])).shape == (0,)
+
+
+def overlapping_boxes():
+    a, b = trimesh.creation.box([1.0, 1.0, 1.0]), trimesh.creation.box([1.0, 1.0, 1.0])
+    b.apply_translation([0.5, 0.5, 0.5])
+    both = trimesh.util.concatenate([a, b])
+    return torch.tensor(both.vertices), torch.tensor(both.faces)
+
+
+def test_boundary_samples_skip_faces_inside_the_solid():
+    from mdcore.geometry.surface_points import boundary_samples
+
+    verts, faces = overlapping_boxes()
+    points, normals = boundary_samples(verts, faces, 6000, torch.Generator().manual_seed(0))
+    assert points.shape == normals.shape == (6000, 3)
+    # no sample strictly inside either box (where the other box's inner faces lie)...
+    margin = 1e-6
+    in_a = ((points > -0.5 + margin) & (points < 0.5 - margin)).all(1)
+    in_b = ((points > margin) & (points < 1.0 - margin)).all(1)
+    assert not (in_a | in_b).any()
+    # ...each lies on a face of the union, its normal along the face's axis
+    assert torch.allclose(normals.norm(dim=1), torch.ones(6000, dtype=torch.float64))
+    assert torch.allclose(normals.abs().amax(1), torch.ones(6000, dtype=torch.float64))
+    # and by area: the union's 12 faces' worth of area minus the 1.5 hidden, 10.5 in all; a
+    # quarter-face (0.25) of the union, x = -0.5 with y, z < 0, holds its share
+    corner = (points[:, 0] == -0.5) & (points[:, 1] < 0) & (points[:, 2] < 0)
+    assert float(corner.double().mean()) == pytest.approx(0.25 / 10.5, rel=0.15)
+
+
+def test_boundary_samples_of_a_closed_mesh_cover_it_with_outward_normals():
+    from mdcore.geometry.surface_points import boundary_samples
+
+    verts, faces = sphere()
+    points, normals = boundary_samples(verts, faces, 4000, torch.Generator().manual_seed(4))
+    radius = points.norm(dim=1)
+    assert radius.max() <= 0.3001 and radius.min() > 0.29
+    assert points.mean(0).abs().max() < 0.01  # spread over the whole sphere
+    assert ((normals * points).sum(1) > 0).all()
