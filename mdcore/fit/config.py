@@ -7,6 +7,9 @@ from dataclasses import asdict, dataclass, replace
 from mdcore.errors import MdError
 from mdcore.geometry.tetgrid import DEFAULT_DEFORM_SCALE
 
+#: the grid resolution at which ``FitConfig.w_normal`` applies unscaled
+NORMAL_RESOLUTION = 64
+
 
 @dataclass(frozen=True)
 class FitConfig:
@@ -28,6 +31,11 @@ class FitConfig:
     w_depth: float = 1.0
     w_mask: float = 1.0
     w_chamfer: float = 1.0
+    # pass 2: 1 - (n . n')^2 between each sampled face normal of the fit and the source's at
+    # the nearest source sample; it flattens the bumps the depth and chamfer terms leave. The
+    # weight holds at R=64 and scales with (R/64)^2 below: a coarse grid cannot follow the
+    # source's normals without moving off its surface (docs/fitting.md)
+    w_normal: float = 5.0
     # holds each SDF to the sign the views give it (mdcore.fit.carving): without it, signs
     # that no rendered surface change reveals never move, and --init random stalls
     w_sign: float = 1.0
@@ -43,6 +51,10 @@ class FitConfig:
     eval_points: int = 20000  # for the reported chamfer
     deform_scale: float = DEFAULT_DEFORM_SCALE
     seed: int = 0
+
+    def normal_weight(self, resolution: int) -> float:
+        """``w_normal`` at grid resolution R: scaled by (R/64)^2 below R=64."""
+        return self.w_normal * min(1.0, (resolution / NORMAL_RESOLUTION) ** 2)
 
     def as_dict(self) -> dict:
         return asdict(self)

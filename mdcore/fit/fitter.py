@@ -23,14 +23,18 @@ from mdcore.fit.carving import sign_loss, view_signs
 from mdcore.fit.config import FitConfig
 from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.surface_points import (
+    boundary_samples,
     chamfer,
     nearest,
+    sample_oriented_surfaces,
     sample_surface,
-    sample_surfaces,
     winding_numbers,
 )
 from mdcore.geometry.tetgrid import TetGrid
 from mdcore.render.cameras import Cameras, random_cameras
+
+#: a target's pool of boundary samples, in multiples of ``FitConfig.eval_points``
+POOL = 1
 
 
 @dataclass(eq=False)
@@ -53,7 +57,10 @@ class Target:
     """What one shape is fitted to, on the fitting device.
 
     :ivar mesh: the normalised source mesh (None for a target of views alone).
-    :ivar points: [P, 3] pool of its surface samples for chamfer; None: no chamfer term.
+    :ivar points: [P, 3] pool of samples on the boundary of its solid
+        (:func:`~mdcore.geometry.surface_points.boundary_samples`) for the chamfer and normal
+        terms; None: neither term.
+    :ivar normals: [P, 3] the unit normals of ``points``' faces (None with ``points``).
     :ivar views: fixed views to match (cameras [K], depth and mask [K, L, H, W]); None: a
         bank of random views rendered from ``mesh``.
     :ivar sdf: [V] starting SDF values; None: from the config's ``init``.
@@ -61,6 +68,7 @@ class Target:
 
     mesh: Mesh | None
     points: torch.Tensor | None
+    normals: torch.Tensor | None = None
     views: Views | None = None
     sdf: torch.Tensor | None = None
 
@@ -79,8 +87,8 @@ def make_target(mesh: Mesh, config: FitConfig, device: torch.device) -> Target:
         raise MdError("the mesh has no faces")
     mesh = mesh.to(device)
     generator = torch.Generator(device=device).manual_seed(config.seed)
-    points = sample_surface(mesh.verts, mesh.faces, 4 * config.eval_points, generator)
-    return Target(mesh, points)
+    points, normals = boundary_samples(mesh.verts, mesh.faces, POOL * config.eval_points, generator)
+    return Target(mesh, points, normals)
 
 
 def initial_sdf(grid: TetGrid, targets: Sequence[Target], config: FitConfig) -> torch.Tensor:
@@ -236,8 +244,11 @@ class Fitter:
             bank = self.renderer.render([t.mesh for t in targets], cameras, c.image_size, layers=2)
         return Views(cameras, bank.depth, bank.mask)
 
-    def _losses(self, meshes, targets, bank: Views, pick, generator) -> dict[str, torch.Tensor]:
-        """Per-shape losses summed over the batch (so each shape sees its own gradient)."""
+    def _losses(
+        self, meshes, targets, bank: Views, pick, generator, normals: bool
+    ) -> dict[str, torch.Tensor]:
+        """Per-shape losses summed over the batch (so each shape sees its own gradient);
+        ``normals``: with the normal term (pass 2, where the mesh topology is fixed)."""
         c = self.config
         batch = torch.arange(len(targets), device=self.device)[:, None]
         views = bank.cameras[batch, pick]
@@ -253,14 +264,23 @@ class Fitter:
         if targets[0].points is None:
             return {"depth": depth, "mask": mask}
         has_surface = torch.tensor([m.num_faces > 0 for m in meshes], device=self.device)
-        ours = sample_surfaces(meshes, c.chamfer_points, generator)
-        pool = torch.stack([t.points for t in targets])  # [B, P, 3]
+        ours, our_normals = sample_oriented_surfaces(meshes, c.chamfer_points, generator)
         pick_points = torch.randint(
-            pool.shape[1], (len(targets), c.chamfer_points), device=self.device, generator=generator
-        )
-        theirs = torch.gather(pool, 1, pick_points[..., None].expand(-1, -1, 3))
-        cham = (chamfer(ours, theirs) * has_surface).sum() / scale**2
-        return {"depth": depth, "mask": mask, "chamfer": cham}
+            targets[0].points.shape[0],
+            (len(targets), c.chamfer_points),
+            device=self.device,
+            generator=generator,
+        )[..., None].expand(-1, -1, 3)
+        theirs = torch.gather(torch.stack([t.points for t in targets]), 1, pick_points)
+        terms = {"depth": depth, "mask": mask}
+        terms["chamfer"] = (chamfer(ours, theirs) * has_surface).sum() / scale**2
+        if normals and c.normal_weight(self.grid.resolution):
+            their_normals = torch.gather(torch.stack([t.normals for t in targets]), 1, pick_points)
+            at = nearest(ours, theirs)[..., None].expand(-1, -1, 3)
+            # unsigned: a fit's faces may wind either way
+            agree = (our_normals * torch.gather(their_normals, 1, at)).sum(-1).square()
+            terms["normal"] = ((1 - agree).mean(1) * has_surface).sum()
+        return terms
 
     # optimisation ----------------------------------------------------------------------
 
@@ -290,7 +310,12 @@ class Fitter:
         if optimise_sdf:
             groups.append({"params": [sdf], "lr": c.lr_sdf})
         optimiser = torch.optim.Adam(groups)
-        weights = {"depth": c.w_depth, "mask": c.w_mask, "chamfer": c.w_chamfer}
+        weights = {
+            "depth": c.w_depth,
+            "mask": c.w_mask,
+            "chamfer": c.w_chamfer,
+            "normal": c.normal_weight(self.grid.resolution),
+        }
         banked = bank.depth.shape[1]
         terms: dict[str, torch.Tensor] = {}
         for step in range(iters):
@@ -300,7 +325,7 @@ class Fitter:
             meshes = self.extract(sdf, deform)
             if all(m.num_faces == 0 for m in meshes):
                 break
-            terms = self._losses(meshes, targets, bank, pick, generator)
+            terms = self._losses(meshes, targets, bank, pick, generator, not optimise_sdf)
             loss = sum(weights[name] * term for name, term in terms.items())
             if optimise_sdf:
                 w0, w1 = c.sdf_reg

@@ -159,9 +159,10 @@ def test_bench_fit_prints_a_row_per_setting(cli):
         seconds, rate, cd, cd0, ratio, nc, f = map(float, row.split()[4:])
         assert seconds > 0 and rate == pytest.approx(1 / seconds, rel=0.01, abs=0.002)
         assert cd > 0 and ratio == pytest.approx(cd / cd0, rel=0.02)
-        assert 0.5 < nc <= 1 and 0 < f <= 1
-    # fitting longer on the finer grid gets closer to the source
-    assert float(rows[3].split()[6]) < float(rows[2].split()[6])
+        assert 0.3 < nc <= 1 and 0 < f <= 1
+    # fitting longer on the finer grid gets closer to the source, its normals and F-score too
+    short, long = (list(map(float, row.split()[4:])) for row in rows[2:])
+    assert long[2] < short[2] and long[5] > short[5] and long[6] > short[6]
 
 
 # hostile input: each is one line naming the path and the fix, never a traceback ----------

@@ -15,7 +15,7 @@ from mdcore.fit.dataset import Shard, find_sources, fit_dataset
 from mdcore.fit.fitter import Fitter, make_target, sdf_edge_regulariser, surface_vertices
 from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.mesh_io import save_mesh
-from mdcore.geometry.surface_points import sample_surface
+from mdcore.geometry.surface_points import boundary_samples, sample_surface
 from mdcore.records.record import GridRecord, load_record, record_to_mesh, save_record
 
 CONFIG = fit_config("fast", iters_sdf=12, iters_offsets=24, image_size=64, eval_points=4000)
@@ -185,10 +185,16 @@ def test_fit_dataset_writes_the_fit_result_and_a_mesh_close_to_the_source(tmp_pa
     )
     mesh = record_to_mesh(record).to_trimesh()
     ours = trimesh.sample.sample_surface(mesh, 30000, seed=3)[0]
-    theirs = trimesh.sample.sample_surface(normalised, 30000, seed=4)[0]
+    # on the boundary of the blob's solid: the ball's faces inside the box are no surface of it
+    theirs = boundary_samples(
+        torch.as_tensor(normalised.vertices),
+        torch.as_tensor(normalised.faces),
+        30000,
+        torch.Generator().manual_seed(4),
+    )[0].numpy()
     cd = (cKDTree(theirs).query(ours)[0] ** 2).mean() + (cKDTree(ours).query(theirs)[0] ** 2).mean()
-    # measured 0.12 steps^2 fitted and 0.37 unfitted (pass 2 skipped, or offsets lost)
-    assert cd < 0.2 * f.grid.spacing**2, cd / f.grid.spacing**2
+    # measured 0.028 steps^2 fitted and 0.27 unfitted (pass 2 skipped, or offsets lost)
+    assert cd < 0.1 * f.grid.spacing**2, cd / f.grid.spacing**2
 
 
 def test_sdf_regulariser_is_zero_without_crossings_and_charges_crossings():
@@ -349,3 +355,30 @@ def test_random_init_reaches_the_winding_init_chamfer():
         results = fit.fit([make_target(m, config, torch.device("cpu")) for m in chairs])
         chamfers[init] = sum(r.chamfer for r in results) / len(results)
     assert chamfers["random"] <= 2 * chamfers["winding"], chamfers
+
+
+def test_the_normal_term_raises_normal_consistency():
+    # pass 2's normal term against the source's normals flattens the bumps that the depth
+    # and chamfer terms leave: at R=24 NC 0.814 -> 0.869 for 8% more chamfer (docs/fitting.md)
+    from mdcore.eval.surface_quality import surface_quality
+    from mdcore.fit.fitter import make_fitter
+    from mdcore.geometry.procedural import make_instance
+
+    grid = get("grid", "bcc")(resolution=24)
+    chair = Mesh.from_trimesh(make_instance("chair", 0, 0)[0])
+    scores = {}
+    for weight in (0.0, 5.0):
+        config = fit_config("default", w_normal=weight, eval_points=8000)
+        fit = make_fitter(grid, config, torch.device("cpu"), renderer="torch")
+        target = make_target(chair, config, torch.device("cpu"))
+        (result,) = fit.fit([target])
+        (mesh,) = fit.extract(result.sdf[None], result.deform[None])
+        scores[weight] = (surface_quality(mesh, chair, points=8000), result.chamfer)
+    (without, chamfer_without), (with_term, chamfer_with) = scores[0.0], scores[5.0]
+    assert with_term.normal_consistency > without.normal_consistency + 0.03, scores
+    assert chamfer_with < 1.25 * chamfer_without, scores
+
+
+def test_the_normal_weight_holds_at_r64_and_falls_with_r_squared_below():
+    config = fit_config("default", w_normal=4.0)
+    assert [config.normal_weight(r) for r in (16, 32, 64, 128)] == [0.25, 1.0, 4.0, 4.0]
