@@ -33,9 +33,6 @@ from mdcore.geometry.surface_points import (
 from mdcore.geometry.tetgrid import TetGrid
 from mdcore.render.cameras import Cameras, random_cameras
 
-#: a target's pool of boundary samples, in multiples of ``FitConfig.eval_points``
-POOL = 1
-
 
 @dataclass(eq=False)
 class Views:
@@ -87,7 +84,8 @@ def make_target(mesh: Mesh, config: FitConfig, device: torch.device) -> Target:
         raise MdError("the mesh has no faces")
     mesh = mesh.to(device)
     generator = torch.Generator(device=device).manual_seed(config.seed)
-    points, normals = boundary_samples(mesh.verts, mesh.faces, POOL * config.eval_points, generator)
+    # one pool serves the per-step draws and the reported chamfer
+    points, normals = boundary_samples(mesh.verts, mesh.faces, config.eval_points, generator)
     return Target(mesh, points, normals)
 
 
@@ -381,7 +379,8 @@ class Fitter:
         return FitResult(sdf.cpu(), deform.cpu(), fitted, unfitted, losses)
 
     def chamfer_to(self, target: Target, sdf: torch.Tensor, deform: torch.Tensor) -> float:
-        """Chamfer (squared distances, normalised units) from the extracted grid to the source."""
+        """Chamfer (squared distances, normalised units) between the extracted grid and the
+        boundary samples of the source."""
         (mesh,) = self.extract(sdf[None], deform[None])
         if mesh.num_faces == 0:
             return math.inf
