@@ -41,10 +41,7 @@ def view_signs(verts: torch.Tensor, views, spacing: float) -> torch.Tensor:
     def window_max(image: torch.Tensor) -> torch.Tensor:  # [B, K, H, W]
         return F.max_pool2d(image.flatten(0, 1), 2 * grow + 1, 1, grow).reshape(image.shape)
 
-    screen = cameras.project(verts, (height, width))  # [B, K, V, 3]
-    x, y, z = screen.unbind(-1)
-    in_image = (x >= 0) & (x < width) & (y >= 0) & (y < height) & (z > cameras.near)
-    pixel = y.floor().long().clamp(0, height - 1) * width + x.floor().long().clamp(0, width - 1)
+    pixel, z, in_image = cameras.pixels(verts, (height, width))  # each [B, K, V]
 
     def at(image: torch.Tensor) -> torch.Tensor:  # [B, K, H, W] -> [B, K, V]
         return torch.gather(image.flatten(2), 2, pixel)

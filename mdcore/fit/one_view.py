@@ -256,17 +256,11 @@ def behind_surface(view: DepthView, points: torch.Tensor) -> torch.Tensor:
         point's pixel sees nothing: free space all along), ``+inf`` where the view says
         nothing (outside the image or the camera's near/far range).
     """
-    camera = view.camera
-    height, width = camera.size
-    screen = camera.cameras(points.device).project(points, camera.size)[0]  # [N, 3]
-    x, y, depth = screen.unbind(-1)
-    inside = (x >= 0) & (x < width) & (y >= 0) & (y < height)
-    inside &= (depth > camera.near) & (depth < camera.far)
-    row = y.floor().long().clamp(0, height - 1)
-    col = x.floor().long().clamp(0, width - 1)
-    seen = view.mask.to(points.device)[row, col]
-    surface = torch.where(seen, view.depth.to(points.device)[row, col], math.inf)
-    return torch.where(inside, depth - surface, math.inf)
+    pixel, depth, in_view = view.camera.cameras(points.device).pixels(points, view.camera.size)
+    pixel, depth, in_view = pixel[0], depth[0], in_view[0]  # one camera: [N]
+    seen = view.mask.to(points.device).flatten()[pixel]
+    surface = torch.where(seen, view.depth.to(points.device).flatten()[pixel], math.inf)
+    return torch.where(in_view, depth - surface, math.inf)
 
 
 def view_target(view: DepthView, grid: TetGrid, device: torch.device) -> Target:

@@ -144,6 +144,24 @@ class Cameras:
         half = 0.5 * height
         return torch.stack([0.5 * width + half * x, half - half * y, depth], dim=-1)
 
+    def pixels(
+        self, points: torch.Tensor, size: Size
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Which pixel of a ``size`` image each point falls in.
+
+        :param points: as :meth:`project`.
+        :returns: ``(pixel, depth, in_view)``, each [*broadcast(S, P), N]: the flat index
+            ``row * width + col`` (clamped into the image), the depth, and whether the point
+            lies inside the image and between the near and far planes.
+        """
+        height, width = image_size(size)
+        x, y, depth = self.project(points, (height, width)).unbind(-1)
+        in_view = (x >= 0) & (x < width) & (y >= 0) & (y < height)
+        in_view &= (depth > self.near) & (depth < self.far)
+        row = y.floor().long().clamp(0, height - 1)
+        col = x.floor().long().clamp(0, width - 1)
+        return row * width + col, depth, in_view
+
 
 def look_at(
     eye: torch.Tensor | Sequence[float],

@@ -45,6 +45,18 @@ def test_projection_matches_intrinsics():
     assert torch.allclose(pix[..., 2], -cam[..., 2])
 
 
+def test_pixels_index_the_image_and_flag_what_is_out_of_view():
+    cam = look_at(torch.tensor([0.0, 0.0, 3.0]), fov_deg=60.0)
+    points = torch.tensor([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.0, 5.0], [40.0, 0.0, 0.0]])
+    pixel, depth, in_view = cam.pixels(points, (40, 80))
+    x = 40.0 + 20.0 / math.tan(math.radians(30.0)) * 0.5 / 3.0
+    assert pixel[:2].tolist() == [20 * 80 + 40, 20 * 80 + int(x)]
+    assert torch.allclose(depth[:2], torch.tensor([3.0, 3.0]))
+    # behind the camera, and far off to the side: not in view, their index still in the image
+    assert in_view.tolist() == [True, True, False, False]
+    assert ((pixel >= 0) & (pixel < 40 * 80)).all()
+
+
 def test_rotations_orthonormal_even_looking_along_up():
     eyes = torch.tensor([[0.0, 2.0, 0.0], [0.0, -2.0, 0.0], [1.0, 1.0, 1.0]])
     cams = look_at(eyes)
