@@ -89,6 +89,11 @@ def make_target(mesh: Mesh, config: FitConfig, device: torch.device) -> Target:
     return Target(mesh, points, normals)
 
 
+#: with no grid vertex inside a shape, the vertices this near its surface (in lattice steps)
+#: start inside
+THIN_STEPS = 0.5
+
+
 def initial_sdf(grid: TetGrid, targets: Sequence[Target], config: FitConfig) -> torch.Tensor:
     """[B, V] starting SDF values in lattice steps, clamped to [-1, 1].
 
@@ -109,6 +114,10 @@ def initial_sdf(grid: TetGrid, targets: Sequence[Target], config: FitConfig) -> 
     for target in targets:
         distance = (verts - target.points[nearest(verts, target.points)]).norm(dim=1)
         inside = inside_vertices(grid, target.mesh, distance)
+        if not inside.any():
+            # a shape thinner than the lattice everywhere holds no vertex: start from the
+            # vertices nearest its surface, a sheet that the offsets can then pull onto it
+            inside = distance <= max(float(distance.min()), THIN_STEPS * grid.spacing)
         steps = (distance / grid.spacing).clamp(max=1.0)
         rows.append(torch.where(inside, -steps, steps).clamp_min_(-1.0))
     return torch.stack(rows)

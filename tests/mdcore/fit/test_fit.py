@@ -382,3 +382,22 @@ def test_the_normal_term_raises_normal_consistency():
 def test_the_normal_weight_holds_at_r64_and_falls_with_r_squared_below():
     config = fit_config("default", w_normal=4.0)
     assert [config.normal_weight(r) for r in (16, 32, 64, 128)] == [0.25, 1.0, 4.0, 4.0]
+
+
+def test_a_shape_thinner_than_the_lattice_still_fits():
+    # a plate 0.02 thick between the vertex planes z = 0 and z = 1/32 of the R=16 grid: no
+    # vertex is inside it, and without a start inside the fit had no surface at all
+    from mdcore.fit.fitter import initial_sdf
+
+    plate = trimesh.creation.box([0.8, 0.6, 0.02])
+    plate.apply_translation([0.0, 0.0, 0.015])
+    mesh = Mesh.from_trimesh(plate)
+    f = fitter(16)
+    target = make_target(mesh, CONFIG, torch.device("cpu"))
+    start = initial_sdf(f.grid, [target], CONFIG)[0]
+    verts = f.grid.tensors("cpu").verts
+    assert not ((verts[:, 2] > 0.005) & (verts[:, 2] < 0.025)).any()
+    assert (start < 0).any()
+    (result,) = f.fit([target])
+    # within a fifth of a lattice step, squared, of the plate (0.0039 is one step squared)
+    assert result.chamfer < 0.2 * f.grid.spacing**2, result.chamfer / f.grid.spacing**2
