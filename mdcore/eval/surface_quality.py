@@ -29,8 +29,12 @@ from dataclasses import dataclass
 import torch
 
 from mdcore.geometry.mesh import Mesh
-from mdcore.geometry.surface_points import boundary_samples, nearest, sample_surface_faces
-from mdcore.render.screen import face_normals
+from mdcore.geometry.surface_points import (
+    boundary_samples,
+    face_normals,
+    nearest,
+    sample_surface_faces,
+)
 
 #: F-score threshold as a fraction of the reference's bounding-box diagonal
 F_SCORE_FRACTION = 0.01

@@ -279,11 +279,14 @@ class Fitter:
             generator=generator,
         )[..., None].expand(-1, -1, 3)
         theirs = torch.gather(torch.stack([t.points for t in targets]), 1, pick_points)
+        normal_term = normals and c.normal_weight(self.grid.resolution)
+        # the normal term pairs each of our samples with the same nearest one as the chamfer
+        at = nearest(ours, theirs) if normal_term else None
         terms = {"depth": depth, "mask": mask}
-        terms["chamfer"] = (chamfer(ours, theirs) * has_surface).sum() / scale**2
-        if normals and c.normal_weight(self.grid.resolution):
+        terms["chamfer"] = (chamfer(ours, theirs, at) * has_surface).sum() / scale**2
+        if normal_term:
             their_normals = torch.gather(torch.stack([t.normals for t in targets]), 1, pick_points)
-            at = nearest(ours, theirs)[..., None].expand(-1, -1, 3)
+            at = at[..., None].expand(-1, -1, 3)
             # unsigned: a fit's faces may wind either way
             agree = (our_normals * torch.gather(their_normals, 1, at)).sum(-1).square()
             terms["normal"] = ((1 - agree).mean(1) * has_surface).sum()

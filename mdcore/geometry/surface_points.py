@@ -70,7 +70,7 @@ def boundary_samples(
         points, face = sample_surface_faces(verts, faces, draw, generator)
         with torch.no_grad():
             points = points.detach()
-            normals = _unit_normals(verts, faces[face])
+            normals = face_normals(verts, faces[face])
             tested = _in_other_part(points, part[face], boxes).nonzero()[:, 0]
             p, n_p = points[tested], normals[tested]
             sides = torch.cat([p + step * n_p, p - step * n_p])
@@ -86,7 +86,7 @@ def boundary_samples(
         draw = max(64, int((n - count) * draw / max(1, int(keep.sum())) * 1.25))
     if count == 0:  # no boundary found (a mesh of internal faces alone): keep every sample
         points, face = sample_surface_faces(verts, faces, n, generator)
-        kept_points, kept_normals = [points.detach()], [_unit_normals(verts, faces[face])]
+        kept_points, kept_normals = [points.detach()], [face_normals(verts, faces[face])]
     points, normals = torch.cat(kept_points), torch.cat(kept_normals)
     repeat = -(-n // points.shape[0])
     return points.repeat(repeat, 1)[:n], normals.repeat(repeat, 1)[:n]
@@ -128,28 +128,19 @@ def _in_other_part(
     return torch.cat(found) if found else own.new_zeros(0, dtype=torch.bool)
 
 
-def _unit_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """[F, 3] unit normals of ``faces`` [F, 3], right-handed in their corner order."""
-    corners = verts[faces]
-    normals = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    return normals / normals.norm(dim=1, keepdim=True).clamp_min(1e-20)
-
-
-def sample_surfaces(
-    meshes: Sequence[Mesh], n: int, generator: torch.Generator | None = None
-) -> torch.Tensor:
-    """``n`` points by area on each of B meshes at once, differentiable w.r.t. the vertices.
-
-    :returns: [B, n, 3]; rows of meshes without faces are zeros.
-    """
-    return sample_oriented_surfaces(meshes, n, generator)[0]
+def face_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """[F, 3] unit normals, right-handed in the face's corner order (outward for CCW faces)."""
+    v = verts[faces]
+    n = torch.linalg.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    return n / n.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(verts.dtype).tiny)
 
 
 def sample_oriented_surfaces(
     meshes: Sequence[Mesh], n: int, generator: torch.Generator | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`sample_surfaces` with the unit normal of each point's face, both
-    differentiable w.r.t. the vertices: ``(points [B, n, 3], normals [B, n, 3])``."""
+    """``n`` points by area on each of B meshes at once, with the unit normal of each point's
+    face, both differentiable w.r.t. the vertices: ``(points [B, n, 3], normals [B, n, 3])``;
+    rows of meshes without faces are zeros."""
     corners = pad_sequence([m.verts[m.faces] for m in meshes], batch_first=True)  # [B, F, 3, 3]
     if corners.shape[1] == 0:
         return corners.new_zeros(len(meshes), n, 3), corners.new_zeros(len(meshes), n, 3)
@@ -207,24 +198,29 @@ def nearest(query: torch.Tensor, points: torch.Tensor, block: int = 2**28) -> to
     return torch.cat(found, dim=1)
 
 
-def one_sided(query: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+def one_sided(
+    query: torch.Tensor, points: torch.Tensor, index: torch.Tensor | None = None
+) -> torch.Tensor:
     """Squared distance from each query point to its nearest point, differentiable.
 
     :param query: [N, 3] or [B, N, 3]; ``points`` likewise. :returns: [N] or [B, N].
+    :param index: ``nearest(query, points)`` if the caller has it already.
     """
-    index = nearest(query, points)
+    if index is None:
+        index = nearest(query, points)
     found = torch.gather(points, -2, index[..., None].expand(*index.shape, 3))
     return (query - found).square().sum(dim=-1)
 
 
-def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+def chamfer(a: torch.Tensor, b: torch.Tensor, a_to_b: torch.Tensor | None = None) -> torch.Tensor:
     """Symmetric chamfer distance: mean squared nearest-neighbour distance, both ways.
 
     :param a: [N, 3] or [B, N, 3] points.
     :param b: [M, 3] or [B, M, 3] points.
+    :param a_to_b: ``nearest(a, b)`` if the caller has it already.
     :returns: scalar or [B], differentiable w.r.t. both.
     """
-    return one_sided(a, b).mean(dim=-1) + one_sided(b, a).mean(dim=-1)
+    return one_sided(a, b, a_to_b).mean(dim=-1) + one_sided(b, a).mean(dim=-1)
 
 
 def winding_numbers(

@@ -1,5 +1,5 @@
 """Screen-space primitives shared by the rasterizers, the interpolation and the silhouette
-walk: projection of packed meshes, edge functions and planes, face normals, pixel centres."""
+walk: projection of packed meshes, edge functions and planes, pixel centres."""
 
 from __future__ import annotations
 
@@ -89,13 +89,6 @@ def corner_edges(corners: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     u = corners.roll(-1, dims=1)[..., :2] - p[:, None]
     w = corners.roll(-2, dims=1)[..., :2] - p[:, None]
     return u[..., 0] * w[..., 1] - u[..., 1] * w[..., 0]
-
-
-def face_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """[F, 3] unit normals, right-handed in the face's corner order (outward for CCW faces)."""
-    v = verts[faces]
-    n = torch.linalg.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
-    return n / n.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(verts.dtype).tiny)
 
 
 def pixel_centres(index: torch.Tensor, width: int, height: int, dtype) -> torch.Tensor:

@@ -105,12 +105,12 @@ def test_winding_numbers_inside_outside_and_overlaps():
 
 def test_batched_sampling_keeps_each_mesh_apart():
     from mdcore.geometry.mesh import Mesh
-    from mdcore.geometry.surface_points import sample_surfaces
+    from mdcore.geometry.surface_points import sample_oriented_surfaces
 
     small, large = sphere(0.1, 2), sphere(0.4, 1)
     empty = Mesh(torch.zeros(0, 3, dtype=torch.float64), torch.zeros(0, 3, dtype=torch.int64))
     meshes = [Mesh(*small), empty, Mesh(*large)]
-    points = sample_surfaces(meshes, 3000, torch.Generator().manual_seed(2))
+    points, _ = sample_oriented_surfaces(meshes, 3000, torch.Generator().manual_seed(2))
     assert points.shape == (3, 3000, 3)
     radius = points.norm(dim=-1)
     assert radius[0].max() <= 0.1001 and radius[0].min() > 0.09
