@@ -2,20 +2,21 @@
 # The GPU measurements of docs/benchmarks.md in one run on a machine that has torch with CUDA
 # (no network needed): installs md (no dependencies) into /tmp, runs the CUDA tests and the
 # benchmarks, and ends with the tables. trimesh, if missing, is taken from wheels in .whl/.
-# Usage: bash docs/benchmarks/gpu_session.sh [sections...]  (default: all; see below)
+# Usage: bash docs/benchmarks/gpu_session.sh [sections...]
+# Sections run in the order given (put first what matters most: a lease may end mid-run);
+# default: tests peak fit quality sample train compile probe paper.
 set -uo pipefail
 source docs/benchmarks/gpu_env.sh
-sections=${*:-"tests peak probe train sample compile fit quality"}
+sections=${*:-"tests peak fit quality sample train compile probe paper"}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-has() { [[ " $sections " == *" $1 "* ]]; }
-if has tests; then
+
+tests() {
   python3 -m pytest -q -p no:cacheprovider tests/md_plugins/extractors tests/md_plugins/renderers \
       tests/mdcore/render -k "cuda or gpu" 2>&1 | tail -3
-fi
-{
-  if has peak; then
-    echo "## bf16 matrix rate (8192^3, median of 10)"
-    python3 - <<'PY'
+}
+peak() {
+  echo "## bf16 matrix rate (8192^3, median of 10)"
+  python3 - <<'PY'
 import torch
 a, b = (torch.randn(8192, 8192, device="cuda", dtype=torch.bfloat16) for _ in range(2))
 for _ in range(3):
@@ -28,42 +29,50 @@ for _ in range(10):
 times.sort()
 print(f"bf16 matmul: {2 * 8192**3 / (times[5] * 1e-3) / 1e12:.0f} TFLOP/s")
 PY
-  fi
-  if has probe; then
-    python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda
-  fi
-  if has train; then
-    echo "## train"
-    md bench train --denoiser unet3d --preset paper --res 64 --batch 4 --precision fp32 bf16 \
-        --steps 10 --warmup 3 --device cuda
-    md bench train --denoiser unet3d --preset small --res 32 64 --batch 16 --precision bf16 \
-        --steps 10 --device cuda
-  fi
-  if has sample; then
-    echo "## sample"
-    md bench sample --res 64 --preset paper --sampler ddim --steps 100 --batch 16 \
-        --precision bf16 --device cuda
-  fi
-  if has compile; then
-    echo "## compiled (recompilations logged to \$OUT/compile.log)"
-    export TORCH_LOGS=recompiles
-    md bench train --denoiser unet3d --preset paper --res 64 --batch 4 --precision bf16 \
-        --compile --steps 10 --warmup 8 --device cuda 2>>"${OUT:-/tmp}/compile.log"
-    md bench sample --res 64 --preset paper --sampler ddim --steps 100 --batch 16 \
-        --precision bf16 --compile --device cuda 2>>"${OUT:-/tmp}/compile.log"
-    unset TORCH_LOGS
-    echo "recompilations: $(grep -c -i recompil "${OUT:-/tmp}/compile.log")"
-  fi
-  if has fit; then
-    echo "## fit, single and batched"
-    md bench fit --res 64 --n 4 --batch 1 --points 10000 --device cuda
-    md bench fit --res 64 --n 32 --batch 32 --points 10000 --device cuda
-  fi
-  if has quality; then
-    echo "## fit quality (#14): default preset, 20 chairs, batch 20; --iters sweep"
-    md bench fit --res 64 --n 20 --batch 20 --iters 160 640 --points 10000 --device cuda
-    echo "## paper preset (random init), 4 chairs, batch 4"
-    timeout 240 python3 -m md_cli.main bench fit --res 64 --n 4 --batch 4 --preset paper \
-        --points 10000 --device cuda
-  fi
-} 2>/dev/null | tee "${OUT:-/tmp}/tables.txt"
+}
+probe() {
+  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda
+}
+train() {
+  echo "## train"
+  md bench train --denoiser unet3d --preset paper --res 64 --batch 4 --precision fp32 bf16 \
+      --steps 10 --warmup 3 --device cuda
+  md bench train --denoiser unet3d --preset small --res 32 64 --batch 16 --precision bf16 \
+      --steps 10 --device cuda
+}
+sample() {
+  echo "## sample"
+  md bench sample --res 64 --preset paper --sampler ddim --steps 100 --batch 16 \
+      --precision bf16 --device cuda
+}
+compile() {
+  echo "## compiled (recompilations logged to \$OUT/compile.log)"
+  export TORCH_LOGS=recompiles
+  md bench train --denoiser unet3d --preset paper --res 64 --batch 4 --precision bf16 \
+      --compile --steps 10 --warmup 8 --device cuda 2>>"${OUT:-/tmp}/compile.log"
+  md bench sample --res 64 --preset paper --sampler ddim --steps 100 --batch 16 \
+      --precision bf16 --compile --device cuda 2>>"${OUT:-/tmp}/compile.log"
+  unset TORCH_LOGS
+  echo "recompilations: $(grep -c -i recompil "${OUT:-/tmp}/compile.log")"
+}
+fit() {
+  echo "## fit, single and batched"
+  md bench fit --res 64 --n 4 --batch 1 --points 10000 --device cuda
+  md bench fit --res 64 --n 32 --batch 32 --points 10000 --device cuda
+}
+quality() {
+  echo "## fit quality (#14): default preset, 20 chairs, batch 20; --iters sweep"
+  md bench fit --res 64 --n 20 --batch 20 --iters 160 640 --points 10000 --device cuda
+}
+paper() {
+  echo "## paper preset (random init), 4 chairs, batch 4"
+  timeout 240 python3 -m md_cli.main bench fit --res 64 --n 4 --batch 4 --preset paper \
+      --points 10000 --device cuda
+}
+
+for section in $sections; do
+  began=$SECONDS
+  if [[ $(type -t "$section") != function ]]; then echo "unknown section: $section"; continue; fi
+  "$section" 2>/dev/null
+  echo "($section: $((SECONDS - began)) s)"
+done | tee "${OUT:-/tmp}/tables.txt"
