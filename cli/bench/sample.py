@@ -7,6 +7,8 @@ refinement (which runs the same pass a second time) and without extraction.
 
 from __future__ import annotations
 
+import itertools
+import statistics
 import sys
 import time
 
@@ -30,23 +32,29 @@ def _model(denoiser: str, preset: str, grid, device, compile_: bool):
     return torch.compile(model) if compile_ else model
 
 
-def time_sampling(model, grid, sampler_name, steps, batch, precision, device) -> float:
-    """Seconds of one batch through the whole loop (after a one-step warm-up)."""
+def time_sampling(model, grid, sampler_name, steps, batch, precision, device) -> list[float]:
+    """Seconds of each step of one batch through the whole loop (after a one-step warm-up),
+    the device synchronised after every step (a step is a whole network call: the sync
+    costs no overlap worth counting, and a slow step, such as a recompilation, shows)."""
     schedule = NoiseSchedule()
     predict = eps_predictor(model, precision)
     generator = torch.Generator(device).manual_seed(0)
     x_T = torch.randn(batch, grid.num_verts, 4, device=device, generator=generator)
     warm = registry.get("sampler", sampler_name)(schedule)
     warm.set_timesteps(1)
+    ends = []
+
+    def lap() -> None:
+        sync(device)
+        ends.append(time.perf_counter())
+
     with torch.no_grad():
         generate(predict, warm, x_T, generator=generator)
         sampler = registry.get("sampler", sampler_name)(schedule)
         sampler.set_timesteps(steps)
-        sync(device)
-        began = time.perf_counter()
-        generate(predict, sampler, x_T, generator=generator)
-        sync(device)
-    return time.perf_counter() - began
+        lap()
+        generate(predict, sampler, x_T, generator=generator, progress=lap)
+    return [b - a for a, b in itertools.pairwise(ends)]
 
 
 @click.command("sample")
@@ -68,6 +76,10 @@ def time_sampling(model, grid, sampler_name, steps, batch, precision, device) ->
 @device_option
 def command(res, denoiser, preset, samplers, steps, batch, precision, compile_, device) -> None:
     """Time the generation loop: seconds per batch and per shape, random weights.
+
+    s/batch is the wall time of the whole loop, ms/step its median step; steady is the
+    s/shape of a loop whose every step took the median, what it costs once warm (a compiled
+    denoiser that recompiles mid-loop shows as an s/shape above steady).
 
     \b
     Example:
@@ -97,9 +109,12 @@ def command(res, denoiser, preset, samplers, steps, batch, precision, compile_, 
                     "device": str(device),
                 }
             )
-            seconds = time_sampling(model, grid, name, n, batch, precision, device)
-            row.values["s/batch"] = seconds
-            row.values["s/shape"] = seconds / batch
+            laps = time_sampling(model, grid, name, n, batch, precision, device)
+            row.values["s/batch"] = sum(laps)
+            row.values["s/shape"] = sum(laps) / batch
+            row.values["ms/step"] = statistics.median(laps) * 1e3
+            row.values["steady"] = statistics.median(laps) * n / batch
             rows.append(row)
             bar.update()
-    click.echo(measured_table(rows, {"s/batch": ".3f", "s/shape": ".3f"}))
+    formats = {"s/batch": ".3f", "s/shape": ".3f", "ms/step": ".1f", "steady": ".3f"}
+    click.echo(measured_table(rows, formats))

@@ -1,6 +1,9 @@
+import torch
 from click.testing import CliRunner
 
+from md_cli.bench.sample import time_sampling
 from md_cli.main import build_cli
+from mdcore import registry
 
 
 def test_bench_sample_prints_a_row_per_sampler():
@@ -10,13 +13,26 @@ def test_bench_sample_prints_a_row_per_sampler():
     assert result.exit_code == 0, result.output
     header, *rows = [line.split() for line in result.stdout.strip().splitlines()]
     assert header[:4] == ["grid", "denoiser", "sampler", "steps"]
+    assert header[7:11] == ["s/batch", "s/shape", "ms/step", "steady"]
     assert [(r[0], r[1], r[2], r[3]) for r in rows] == [
         ("bcc-8", "unet3d/tiny", "ddim", "2"),
         ("bcc-8", "unet3d/tiny", "ddpm", "3"),
     ]
-    for row in rows:
-        per_batch, per_shape = float(row[7]), float(row[8])
+    for row, steps in zip(rows, (2, 3), strict=True):
+        per_batch, per_shape, ms_step, steady = map(float, row[7:11])
         assert per_batch > 0 and abs(per_shape - per_batch / 2) <= 0.001
+        assert abs(steady - ms_step * 1e-3 * steps / 2) <= 0.001 + 0.0005 * steps
+
+
+def test_time_sampling_times_every_step():
+    grid = registry.get("grid", "bcc")(resolution=8)
+    factory = registry.get("denoiser", "unet3d")
+    model = factory(grid, factory.config_class.preset("tiny")).eval()
+    calls = []
+    model.register_forward_pre_hook(lambda module, args: calls.append(args[1]))
+    laps = time_sampling(model, grid, "ddim", 5, 2, "fp32", torch.device("cpu"))
+    # the warm-up's one call, then one lap per timed call
+    assert len(calls) == 6 and len(laps) == 5 and all(lap > 0 for lap in laps)
 
 
 def test_bench_sample_needs_matching_steps():
