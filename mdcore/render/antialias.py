@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import torch
 
+from mdcore.geometry.packed import PackedMeshes
 from mdcore.render.screen import edge_function, edge_planes, pixel_centres, view_corners
-from mdcore.render.types import PackedMeshes
 
 #: how many triangles the silhouette search walks through between two pixel centres
 SILHOUETTE_STEPS = 6

@@ -14,17 +14,11 @@ import torch
 
 from mdcore.errors import MdError
 from mdcore.geometry.mesh import Mesh
+from mdcore.geometry.packed import PackedMeshes, pack_meshes
 from mdcore.render.cameras import Cameras, Size, image_size
 from mdcore.render.interpolate import interpolate
 from mdcore.render.screen import project_packed
-from mdcore.render.types import (
-    PackedMeshes,
-    RasterJob,
-    RenderOutput,
-    keys_to_ids,
-    pack_meshes,
-    peel_threshold,
-)
+from mdcore.render.types import RasterJob, RenderOutput, keys_to_ids, peel_threshold
 
 #: ``depth_test(job)`` returns this: threshold [B*K*H*W] int64 (``None`` for the first layer,
 #: where every fragment passes) -> keys [B*K*H*W] int64, the smallest

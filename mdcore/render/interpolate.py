@@ -12,10 +12,11 @@ from __future__ import annotations
 
 import torch
 
+from mdcore.geometry.packed import PackedMeshes
 from mdcore.geometry.surface_points import face_normals
 from mdcore.render.antialias import SILHOUETTE_STEPS, silhouette_mask
 from mdcore.render.screen import corner_edges, pixel_centres
-from mdcore.render.types import BACKGROUND_DEPTH, PackedMeshes, RenderOutput
+from mdcore.render.types import BACKGROUND_DEPTH, RenderOutput
 
 
 def interpolate(

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import torch
 
+from mdcore.geometry.packed import PackedMeshes, host_ints
 from mdcore.render.cameras import Cameras, Size
-from mdcore.render.types import PackedMeshes
 
 
 def project_packed(packed: PackedMeshes, cameras: Cameras, size: Size) -> torch.Tensor:
@@ -14,12 +14,16 @@ def project_packed(packed: PackedMeshes, cameras: Cameras, size: Size) -> torch.
 
     :param cameras: shape [B, K].
     """
-    offsets = packed.vert_offsets
-    parts = [
-        cameras[b].project(packed.verts[offsets[b] : offsets[b + 1]], size)
-        for b in range(packed.num_meshes)
-    ]
-    return torch.cat(parts, dim=1)
+    # one projection of all vertices through their own mesh's cameras, not one per mesh: a
+    # batch of 32 shapes would otherwise cost some 40 launches per mesh and render call
+    device = packed.verts.device
+    vert_mesh = torch.repeat_interleave(
+        torch.arange(packed.num_meshes, device=device),
+        host_ints(packed.vert_offsets, device).diff(),
+        output_size=packed.vert_offsets[-1],
+    )
+    screen = cameras[vert_mesh].project(packed.verts[:, None, None], size)  # [V, K, 1, 3]
+    return screen[:, :, 0].transpose(0, 1)
 
 
 def edge_function(a: torch.Tensor, b: torch.Tensor, p: torch.Tensor) -> torch.Tensor:

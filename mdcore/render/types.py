@@ -1,16 +1,12 @@
-"""What renderers produce and consume: the render buffers, packed meshes, a raster job, and
-the visibility keys of depth peeling."""
+"""What renderers produce and consume: the render buffers, a raster job, and the visibility
+keys of depth peeling (the packed meshes they draw: :mod:`mdcore.geometry.packed`)."""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
-
-from mdcore.errors import MdError
-from mdcore.geometry.mesh import Mesh
 
 #: depth written where no surface is seen (the paper's constant)
 BACKGROUND_DEPTH = 20.0
@@ -39,51 +35,6 @@ class RenderOutput:
     normal: torch.Tensor
     tri_id: torch.Tensor
     bary: torch.Tensor
-
-
-@dataclass(eq=False)
-class PackedMeshes:
-    """B meshes concatenated into one vertex and one face list (face indices offset).
-
-    :ivar verts: [V, 3] all vertices.
-    :ivar faces: [F, 3] int64 indices into ``verts``.
-    :ivar face_mesh: [F] int64 mesh of each face.
-    :ivar vert_offsets: B + 1 vertex offsets (host ints).
-    :ivar face_offsets: [B + 1] int64 face offsets.
-    """
-
-    verts: torch.Tensor
-    faces: torch.Tensor
-    face_mesh: torch.Tensor
-    vert_offsets: list[int]
-    face_offsets: torch.Tensor
-
-    @property
-    def num_meshes(self) -> int:
-        return len(self.vert_offsets) - 1
-
-
-def pack_meshes(meshes: Sequence[Mesh], device: torch.device | str | None = None) -> PackedMeshes:
-    """Concatenate ``meshes`` (vertices keep their autograd history)."""
-    if not meshes:
-        raise MdError("nothing to render: pass at least one mesh")
-    device = torch.device(device) if device is not None else meshes[0].verts.device
-    dtype = meshes[0].verts.dtype if meshes[0].verts.is_floating_point() else torch.float32
-    vert_offsets, face_offsets = [0], [0]
-    verts, faces, face_mesh = [], [], []
-    for b, mesh in enumerate(meshes):
-        verts.append(mesh.verts.to(device=device, dtype=dtype))
-        faces.append(mesh.faces.to(device=device, dtype=torch.int64) + vert_offsets[-1])
-        face_mesh.append(torch.full((mesh.num_faces,), b, dtype=torch.int64, device=device))
-        vert_offsets.append(vert_offsets[-1] + mesh.num_verts)
-        face_offsets.append(face_offsets[-1] + mesh.num_faces)
-    return PackedMeshes(
-        torch.cat(verts).reshape(-1, 3),
-        torch.cat(faces).reshape(-1, 3),
-        torch.cat(face_mesh),
-        vert_offsets,
-        torch.tensor(face_offsets, dtype=torch.int64, device=device),
-    )
 
 
 @dataclass(frozen=True, eq=False)

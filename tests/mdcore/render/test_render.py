@@ -12,6 +12,7 @@ from md_plugins.renderers.torch_raster import TorchRasterizer
 from mdcore import pick
 from mdcore.errors import MdError
 from mdcore.geometry.mesh import Mesh
+from mdcore.geometry.packed import pack_meshes
 from mdcore.render import antialias
 from mdcore.render.antialias import SILHOUETTE_STEPS, face_adjacency, silhouette_mask
 from mdcore.render.backend import broadcast_cameras
@@ -19,7 +20,7 @@ from mdcore.render.cameras import look_at
 from mdcore.render.interpolate import interpolate
 from mdcore.render.screen import project_packed
 from mdcore.render.shade import shade
-from mdcore.render.types import BACKGROUND_DEPTH, pack_meshes
+from mdcore.render.types import BACKGROUND_DEPTH
 
 FOV = 40.0
 SIZE = 64
