@@ -22,6 +22,7 @@ from mdcore.errors import MdError
 from mdcore.fit.carving import sign_loss, view_signs
 from mdcore.fit.config import FitConfig
 from mdcore.geometry.mesh import Mesh
+from mdcore.geometry.packed import host_ints
 from mdcore.geometry.surface_points import (
     boundary_samples,
     chamfer,
@@ -270,7 +271,7 @@ class Fitter:
         mask = (out.mask[:, :, 0] - mask_t[:, :, 0]).square().flatten(1).mean(1).sum()
         if targets[0].points is None:
             return {"depth": depth, "mask": mask}
-        has_surface = torch.tensor([m.num_faces > 0 for m in meshes], device=self.device)
+        has_surface = host_ints([m.num_faces for m in meshes], self.device) > 0
         ours, our_normals = sample_oriented_surfaces(meshes, c.chamfer_points, generator)
         pick_points = torch.randint(
             targets[0].points.shape[0],

@@ -6,9 +6,9 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-from torch.nn.utils.rnn import pad_sequence
 
 from mdcore.geometry.mesh import Mesh
+from mdcore.geometry.packed import pack_meshes
 
 #: draws of :func:`boundary_samples` before it repeats the samples it has
 BOUNDARY_ROUNDS = 8
@@ -141,13 +141,22 @@ def sample_oriented_surfaces(
     """``n`` points by area on each of B meshes at once, with the unit normal of each point's
     face, both differentiable w.r.t. the vertices: ``(points [B, n, 3], normals [B, n, 3])``;
     rows of meshes without faces are zeros."""
-    corners = pad_sequence([m.verts[m.faces] for m in meshes], batch_first=True)  # [B, F, 3, 3]
-    if corners.shape[1] == 0:
-        return corners.new_zeros(len(meshes), n, 3), corners.new_zeros(len(meshes), n, 3)
+    most = max(m.num_faces for m in meshes)
+    if most == 0:
+        blank = meshes[0].verts.new_zeros(len(meshes), n, 3)
+        return blank, blank.clone()
+    # indexed packed, not per mesh: the launches of a step do not grow with the batch
+    packed = pack_meshes(meshes)
+    corners = packed.verts[packed.faces]  # [F, 3, 3]
     with torch.no_grad():
-        areas = torch.linalg.cross(
-            corners[:, :, 1] - corners[:, :, 0], corners[:, :, 2] - corners[:, :, 0]
+        slot = torch.arange(most, device=corners.device)
+        row = packed.face_offsets[:-1, None] + slot  # [B, most]: packed face of each slot
+        real = slot < packed.face_offsets.diff()[:, None]
+        row = row.clamp_(max=corners.shape[0] - 1)
+        area = torch.linalg.cross(
+            corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
         ).norm(dim=-1)
+        areas = torch.where(real, area[row], 0.0)
         empty = areas.sum(dim=1) == 0
         areas[empty] = 1.0  # any valid row; these samples are zeroed below
         chosen = torch.multinomial(areas, n, replacement=True, generator=generator)  # [B, n]
@@ -156,7 +165,7 @@ def sample_oriented_surfaces(
         )
         flip = (u + v) > 1
         u, v = torch.where(flip, 1 - u, u), torch.where(flip, 1 - v, v)
-    tri = torch.gather(corners, 1, chosen[..., None, None].expand(-1, -1, 3, 3))
+    tri = corners[torch.gather(row, 1, chosen)]  # [B, n, 3, 3]
     edge1, edge2 = tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0]
     points = tri[:, :, 0] + u * edge1 + v * edge2
     normals = torch.linalg.cross(edge1, edge2)
