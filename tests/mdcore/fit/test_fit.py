@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from mdcore import get
 from mdcore.fit.config import fit_config
@@ -15,6 +16,7 @@ from mdcore.fit.dataset import Shard, find_sources, fit_dataset
 from mdcore.fit.fitter import Fitter, make_target, sdf_edge_regulariser, surface_vertices
 from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.mesh_io import save_mesh
+from mdcore.geometry.procedural import make_instance
 from mdcore.geometry.surface_points import boundary_samples, sample_surface
 from mdcore.records.record import GridRecord, load_record, record_to_mesh, save_record
 
@@ -401,3 +403,66 @@ def test_a_shape_thinner_than_the_lattice_still_fits():
     (result,) = f.fit([target])
     # within a fifth of a lattice step, squared, of the plate (0.0039 is one step squared)
     assert result.chamfer < 0.2 * f.grid.spacing**2, result.chamfer / f.grid.spacing**2
+
+
+class _CountOps(TorchDispatchMode):
+    """Counts the aten calls that compute (views and aliases launch nothing on a GPU)."""
+
+    VIEWS = frozenset(
+        [
+            "view",
+            "select",
+            "slice",
+            "expand",
+            "unsqueeze",
+            "reshape",
+            "detach",
+            "t",
+            "as_strided",
+            "_unsafe_view",
+            "permute",
+            "transpose",
+            "squeeze",
+            "alias",
+            "unbind",
+            "split",
+            "split_with_sizes",
+            "narrow",
+            "lift_fresh",
+            "empty",
+            "empty_like",
+            "diagonal",
+        ]
+    )
+
+    def __init__(self):
+        super().__init__()
+        self.count = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.count += func.__name__.split(".")[0] not in self.VIEWS
+        return func(*args, **(kwargs or {}))
+
+
+def test_a_fit_step_costs_about_as_many_ops_for_eight_shapes_as_for_two():
+    """On a GPU each op is a launch and the fit is launch-bound: a loop over the meshes
+    inside the step (61 ops a shape per step before the packed sampling and projection)
+    would make batching pay little."""
+    chairs = [Mesh.from_trimesh(make_instance("chair", 0, i)[0]) for i in range(8)]
+
+    def ops_per_step(count: int) -> float:
+        totals = []
+        for offsets in (2, 4):
+            config = fit_config("fast", iters_sdf=2, iters_offsets=offsets, image_size=32)
+            targets = [make_target(m, config, torch.device("cpu")) for m in chairs[:count]]
+            counter = _CountOps()
+            with counter:
+                fitter(12, config).fit(targets)
+            totals.append(counter.count)
+        return (totals[1] - totals[0]) / 2
+
+    two, eight = ops_per_step(2), ops_per_step(8)
+    assert two > 300  # the step was counted
+    # what still grows on the CPU: a KD-tree per shape in the nearest-neighbour search (4 ops
+    # a shape) and the silhouette walk's early exit, which more shapes delay (6-7)
+    assert (eight - two) / 6 <= 16
