@@ -253,12 +253,16 @@ class Fitter:
         return Views(cameras, bank.depth, bank.mask)
 
     def _losses(
-        self, meshes, targets, bank: Views, pick, generator, normals: bool
+        self, meshes, pools, bank: Views, pick, generator, normals: bool
     ) -> dict[str, torch.Tensor]:
-        """Per-shape losses summed over the batch (so each shape sees its own gradient);
-        ``normals``: with the normal term (pass 2, where the mesh topology is fixed)."""
+        """Per-shape losses summed over the batch (so each shape sees its own gradient).
+
+        :param pools: the targets' sample pools and their normals, ``([B, P, 3], [B, P, 3])``;
+            None: targets of views alone (no chamfer or normal term).
+        :param normals: with the normal term (pass 2, where the mesh topology is fixed).
+        """
         c = self.config
-        batch = torch.arange(len(targets), device=self.device)[:, None]
+        batch = torch.arange(len(meshes), device=self.device)[:, None]
         views = bank.cameras[batch, pick]
         layers, height, width = bank.depth.shape[2:]
         out = self.renderer.render(meshes, views, (height, width), layers=layers)
@@ -269,24 +273,25 @@ class Fitter:
         depth_err = (out.depth - depth_t).abs() / scale * hit_both
         depth = (depth_err.flatten(1).sum(1) / hit_both.flatten(1).sum(1).clamp_min(1)).sum()
         mask = (out.mask[:, :, 0] - mask_t[:, :, 0]).square().flatten(1).mean(1).sum()
-        if targets[0].points is None:
+        if pools is None:
             return {"depth": depth, "mask": mask}
+        pool, pool_normals = pools
         has_surface = host_ints([m.num_faces for m in meshes], self.device) > 0
         ours, our_normals = sample_oriented_surfaces(meshes, c.chamfer_points, generator)
         pick_points = torch.randint(
-            targets[0].points.shape[0],
-            (len(targets), c.chamfer_points),
+            pool.shape[1],
+            (len(meshes), c.chamfer_points),
             device=self.device,
             generator=generator,
         )[..., None].expand(-1, -1, 3)
-        theirs = torch.gather(torch.stack([t.points for t in targets]), 1, pick_points)
+        theirs = torch.gather(pool, 1, pick_points)
         normal_term = normals and c.normal_weight(self.grid.resolution)
         # the normal term pairs each of our samples with the same nearest one as the chamfer
         at = nearest(ours, theirs) if normal_term else None
         terms = {"depth": depth, "mask": mask}
         terms["chamfer"] = (chamfer(ours, theirs, at) * has_surface).sum() / scale**2
         if normal_term:
-            their_normals = torch.gather(torch.stack([t.normals for t in targets]), 1, pick_points)
+            their_normals = torch.gather(pool_normals, 1, pick_points)
             at = at[..., None].expand(-1, -1, 3)
             # unsigned: a fit's faces may wind either way
             agree = (our_normals * torch.gather(their_normals, 1, at)).sum(-1).square()
@@ -328,6 +333,12 @@ class Fitter:
             "normal": c.normal_weight(self.grid.resolution),
         }
         banked = bank.depth.shape[1]
+        pools = None
+        if targets[0].points is not None:  # stacked once, not every step
+            pools = (
+                torch.stack([t.points for t in targets]),
+                torch.stack([t.normals for t in targets]),
+            )
         terms: dict[str, torch.Tensor] = {}
         for step in range(iters):
             pick = torch.randint(
@@ -336,7 +347,7 @@ class Fitter:
             meshes = self.extract(sdf, deform)
             if all(m.num_faces == 0 for m in meshes):
                 break
-            terms = self._losses(meshes, targets, bank, pick, generator, not optimise_sdf)
+            terms = self._losses(meshes, pools, bank, pick, generator, not optimise_sdf)
             loss = sum(weights[name] * term for name, term in terms.items())
             if optimise_sdf:
                 w0, w1 = c.sdf_reg

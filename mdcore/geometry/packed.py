@@ -33,6 +33,11 @@ class PackedMeshes:
     def num_meshes(self) -> int:
         return len(self.vert_offsets) - 1
 
+    @property
+    def vert_mesh(self) -> torch.Tensor:
+        """[V] int64 mesh of each vertex."""
+        return mesh_index(self.vert_offsets, self.verts.device)
+
 
 def pack_meshes(meshes: Sequence[Mesh], device: torch.device | str | None = None) -> PackedMeshes:
     """Concatenate ``meshes`` (vertices keep their autograd history)."""
@@ -40,16 +45,12 @@ def pack_meshes(meshes: Sequence[Mesh], device: torch.device | str | None = None
         raise MdError("nothing to render: pass at least one mesh")
     device = torch.device(device) if device is not None else meshes[0].verts.device
     dtype = meshes[0].verts.dtype if meshes[0].verts.is_floating_point() else torch.float32
-    vert_offsets = [0]
-    face_counts = []
+    vert_offsets, face_offsets = [0], [0]
     for mesh in meshes:
         vert_offsets.append(vert_offsets[-1] + mesh.num_verts)
-        face_counts.append(mesh.num_faces)
+        face_offsets.append(face_offsets[-1] + mesh.num_faces)
     # the offsets and mesh ids of all faces at once: launches per batch, not per mesh
-    counts = host_ints(face_counts, device)
-    face_mesh = torch.repeat_interleave(
-        torch.arange(len(meshes), device=device), counts, output_size=sum(face_counts)
-    )
+    face_mesh = mesh_index(face_offsets, device)
     starts = host_ints(vert_offsets[:-1], device)
     faces = torch.cat([mesh.faces.to(device=device, dtype=torch.int64) for mesh in meshes])
     return PackedMeshes(
@@ -57,7 +58,17 @@ def pack_meshes(meshes: Sequence[Mesh], device: torch.device | str | None = None
         faces.reshape(-1, 3) + starts[face_mesh, None],
         face_mesh,
         vert_offsets,
-        torch.nn.functional.pad(counts.cumsum(0), (1, 0)),
+        host_ints(face_offsets, device),
+    )
+
+
+def mesh_index(offsets: Sequence[int], device: torch.device) -> torch.Tensor:
+    """[offsets[-1]] int64: which of the ``len(offsets) - 1`` meshes each packed element
+    (vertex or face) belongs to, from the host offsets."""
+    return torch.repeat_interleave(
+        torch.arange(len(offsets) - 1, device=device),
+        host_ints(offsets, device).diff(),
+        output_size=offsets[-1],
     )
 
 

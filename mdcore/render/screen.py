@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import torch
 
-from mdcore.geometry.packed import PackedMeshes, host_ints
+from mdcore.geometry.packed import PackedMeshes
 from mdcore.render.cameras import Cameras, Size
 
 
@@ -16,13 +16,7 @@ def project_packed(packed: PackedMeshes, cameras: Cameras, size: Size) -> torch.
     """
     # one projection of all vertices through their own mesh's cameras, not one per mesh: a
     # batch of 32 shapes would otherwise cost some 40 launches per mesh and render call
-    device = packed.verts.device
-    vert_mesh = torch.repeat_interleave(
-        torch.arange(packed.num_meshes, device=device),
-        host_ints(packed.vert_offsets, device).diff(),
-        output_size=packed.vert_offsets[-1],
-    )
-    screen = cameras[vert_mesh].project(packed.verts[:, None, None], size)  # [V, K, 1, 3]
+    screen = cameras[packed.vert_mesh].project(packed.verts[:, None, None], size)  # [V, K, 1, 3]
     return screen[:, :, 0].transpose(0, 1)
 
 
