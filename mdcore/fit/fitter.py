@@ -390,28 +390,38 @@ class Fitter:
         )
         with torch.no_grad():
             deform = torch.where(surface_vertices(self.grid, signs)[..., None], deform, 0.0)
-            return [
-                self._result(signs[b], deform[b], target, losses)
-                for b, target in enumerate(targets)
-            ]
+            return self._results(signs, deform, targets, losses)
 
-    def _result(self, sdf, deform, target: Target, losses) -> FitResult:
-        if target.points is None:  # views alone: no surface to measure against
-            return FitResult(sdf.cpu(), deform.cpu(), math.nan, math.nan, losses)
-        fitted = self.chamfer_to(target, sdf, deform)
-        unfitted = self.chamfer_to(target, sdf, torch.zeros_like(deform))
-        return FitResult(sdf.cpu(), deform.cpu(), fitted, unfitted, losses)
+    def _results(self, signs, deform, targets: Sequence[Target], losses) -> list[FitResult]:
+        """Each shape's result with its chamfer to the source, fitted and with offsets at
+        zero: all 2B grids are extracted in one call and the chamfers read back at once."""
+        fitted = self.chamfers(signs, deform, targets)
+        unfitted = self.chamfers(signs, torch.zeros_like(deform), targets)
+        signs, deform = signs.cpu(), deform.cpu()
+        return [
+            FitResult(signs[b], deform[b], fitted[b], unfitted[b], losses)
+            for b in range(len(targets))
+        ]
 
-    def chamfer_to(self, target: Target, sdf: torch.Tensor, deform: torch.Tensor) -> float:
-        """Chamfer (squared distances, normalised units) between the extracted grid and the
-        boundary samples of the source."""
-        (mesh,) = self.extract(sdf[None], deform[None])
-        if mesh.num_faces == 0:
-            return math.inf
-        generator = torch.Generator(device=self.device).manual_seed(self.config.seed + 1)
+    def chamfers(
+        self, sdf: torch.Tensor, deform: torch.Tensor, targets: Sequence[Target]
+    ) -> list[float]:
+        """Chamfer (squared distances, normalised units) between each extracted grid state
+        (``sdf`` [B, V], ``deform`` [B, V, 3]) and its target's boundary samples; inf for a
+        grid with no surface, nan for a target of views alone."""
         n = self.config.eval_points
-        ours = sample_surface(mesh.verts, mesh.faces, n, generator)
-        return float(chamfer(ours, target.points[:n]))
+        values = []
+        for mesh, target in zip(self.extract(sdf, deform), targets, strict=True):
+            if target.points is None:
+                values.append(sdf.new_tensor(math.nan))
+            elif mesh.num_faces == 0:
+                values.append(sdf.new_tensor(math.inf))
+            else:
+                # a generator per shape: its chamfer does not depend on its batch
+                generator = torch.Generator(device=self.device).manual_seed(self.config.seed + 1)
+                ours = sample_surface(mesh.verts, mesh.faces, n, generator)
+                values.append(chamfer(ours, target.points[:n]))
+        return torch.stack(values).tolist()
 
 
 def make_fitter(
