@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -13,7 +14,13 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from mdcore import get
 from mdcore.fit.config import fit_config
 from mdcore.fit.dataset import Shard, find_sources, fit_dataset
-from mdcore.fit.fitter import Fitter, make_target, sdf_edge_regulariser, surface_vertices
+from mdcore.fit.fitter import (
+    Fitter,
+    Target,
+    make_target,
+    sdf_edge_regulariser,
+    surface_vertices,
+)
 from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.mesh_io import save_mesh
 from mdcore.geometry.procedural import make_instance
@@ -71,6 +78,21 @@ def test_reported_chamfer_is_the_extracted_surface_against_the_source(fitted):
     squared = torch.cdist(points.double(), target.points[:4000].double()) ** 2
     expected = float(squared.min(1).values.mean() + squared.min(0).values.mean())
     assert expected == pytest.approx(result.chamfer, rel=0.25)
+
+
+def test_a_batch_reports_each_shape_the_chamfer_it_gets_alone(fitted):
+    f, target, result = fitted
+    sdf, deform = result.sdf[None], result.deform[None]
+    (alone,) = f.chamfers(sdf, deform, [target])
+    empty = torch.ones_like(sdf)  # all outside: no surface
+    views_only = Target(mesh=None, points=None)
+    batched = f.chamfers(
+        torch.cat([sdf, empty, sdf, sdf]),
+        torch.cat([deform] * 4),
+        [target, target, views_only, target],
+    )
+    assert batched[1] == math.inf and math.isnan(batched[2])
+    assert batched[0] == batched[3] == alone == pytest.approx(result.chamfer)
 
 
 # end to end: fit -> record -> mesh, against references that share no code with the fit -----
