@@ -395,8 +395,12 @@ class Fitter:
     def _results(self, signs, deform, targets: Sequence[Target], losses) -> list[FitResult]:
         """Each shape's result with its chamfer to the source, fitted and with offsets at
         zero: all 2B grids are extracted in one call and the chamfers read back at once."""
-        fitted = self.chamfers(signs, deform, targets)
-        unfitted = self.chamfers(signs, torch.zeros_like(deform), targets)
+        both = self.chamfers(
+            torch.cat([signs, signs]),
+            torch.cat([deform, torch.zeros_like(deform)]),
+            [*targets, *targets],
+        )
+        fitted, unfitted = both[: len(targets)], both[len(targets) :]
         signs, deform = signs.cpu(), deform.cpu()
         return [
             FitResult(signs[b], deform[b], fitted[b], unfitted[b], losses)
@@ -408,20 +412,24 @@ class Fitter:
     ) -> list[float]:
         """Chamfer (squared distances, normalised units) between each extracted grid state
         (``sdf`` [B, V], ``deform`` [B, V, 3]) and its target's boundary samples; inf for a
-        grid with no surface, nan for a target of views alone."""
+        grid with no surface, nan for a target of views alone (its grid is not extracted)."""
+        values = sdf.new_full((len(targets),), math.nan)
+        measured = [b for b, target in enumerate(targets) if target.points is not None]
+        if not measured:
+            return values.tolist()
+        rows = host_ints(measured, sdf.device)
         n = self.config.eval_points
-        values = []
-        for mesh, target in zip(self.extract(sdf, deform), targets, strict=True):
-            if target.points is None:
-                values.append(sdf.new_tensor(math.nan))
-            elif mesh.num_faces == 0:
-                values.append(sdf.new_tensor(math.inf))
+        found = []
+        for mesh, b in zip(self.extract(sdf[rows], deform[rows]), measured, strict=True):
+            if mesh.num_faces == 0:
+                found.append(sdf.new_tensor(math.inf))
             else:
                 # a generator per shape: its chamfer does not depend on its batch
                 generator = torch.Generator(device=self.device).manual_seed(self.config.seed + 1)
                 ours = sample_surface(mesh.verts, mesh.faces, n, generator)
-                values.append(chamfer(ours, target.points[:n]))
-        return torch.stack(values).tolist()
+                found.append(chamfer(ours, targets[b].points[:n]))
+        values[rows] = torch.stack(found)
+        return values.tolist()
 
 
 def make_fitter(
