@@ -41,8 +41,10 @@ class FitConfig:
     w_sign: float = 1.0
     # The SDF edge regulariser's weight falls from sdf_reg[0] to sdf_reg[1] over the first
     # sdf_reg_steps steps of pass 1 and stays at sdf_reg[1]: tied to the pass length, a long
-    # pass spent long at the high weight, which erodes thin parts (docs/fitting.md).
-    sdf_reg: tuple[float, float] = (0.2, 0.01)
+    # pass spent long at the high weight, which erodes thin parts (docs/fitting.md). A
+    # quarter of nvdiffrec's (0.2, 0.01): the term is a mean per shape, and these weights
+    # keep the pull the defaults were tuned at (docs/fitting.md, "The regulariser per shape").
+    sdf_reg: tuple[float, float] = (0.05, 0.0025)
     sdf_reg_steps: int = 60
     # Offsets optimised in pass 1 compensate wrong signs, which pass 2 then has to undo; off,
     # the signs converge (a 4x longer pass 1 at R=16: 10x worse chamfer on, 1.1x off)

@@ -181,20 +181,21 @@ def sdf_edge_regulariser(grid: TetGrid, sdf: torch.Tensor) -> torch.Tensor:
     """Cross-entropy pulling each end of a sign-changing edge towards the other end's sign.
 
     nvdiffrec's regulariser: it charges every surface crossing, so spurious ones (floaters,
-    internal sheets) that the image losses do not see are removed.
+    internal sheets) that the image losses do not see are removed. A mean over each shape's
+    crossing edges, summed over the batch like the other losses: a shape's pull does not
+    depend on how many crossings its batch mates have. Masked rather than indexed, so no
+    step waits on the device to count the crossings.
 
     :param sdf: [B, V].
     :returns: scalar.
     """
     edges = grid.tensors(sdf.device).edges
-    a, b = sdf[:, edges[:, 0]], sdf[:, edges[:, 1]]
+    a, b = sdf[:, edges[:, 0]], sdf[:, edges[:, 1]]  # [B, E]
     crossing = (a > 0) != (b > 0)
-    if not bool(crossing.any()):
-        return sdf.new_zeros(())
-    a, b = a[crossing], b[crossing]
-    return F.binary_cross_entropy_with_logits(
-        a, (b > 0).to(a.dtype)
-    ) + F.binary_cross_entropy_with_logits(b, (a > 0).to(b.dtype))
+    charge = F.binary_cross_entropy_with_logits(
+        a, (b > 0).to(a.dtype), reduction="none"
+    ) + F.binary_cross_entropy_with_logits(b, (a > 0).to(b.dtype), reduction="none")
+    return ((charge * crossing).sum(1) / crossing.sum(1).clamp_min(1)).sum()
 
 
 def surface_vertices(grid: TetGrid, sdf: torch.Tensor) -> torch.Tensor:
@@ -325,7 +326,8 @@ class Fitter:
             groups.append({"params": [deform], "lr": c.lr_deform})
         if optimise_sdf:
             groups.append({"params": [sdf], "lr": c.lr_sdf})
-        optimiser = torch.optim.Adam(groups)
+        # fused on CUDA: one update kernel per group, its step count kept on the device
+        optimiser = torch.optim.Adam(groups, fused=self.device.type == "cuda")
         weights = {
             "depth": c.w_depth,
             "mask": c.w_mask,

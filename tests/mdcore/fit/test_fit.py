@@ -235,6 +235,23 @@ def test_sdf_regulariser_is_zero_without_crossings_and_charges_crossings():
     assert torch.all(g[far] == 0)
 
 
+def test_a_shape_gets_the_same_regulariser_pull_in_any_batch():
+    """Batch mates with many crossings (or none) must not dilute a shape's pull."""
+    grid = get("grid", "bcc")(resolution=8)
+    verts = grid.tensors().verts
+    plane = verts[:, 0] - 0.1
+    ripples = torch.sin(12 * verts).sum(1)  # many more crossings than the plane
+    alone = plane[None].clone().requires_grad_(True)
+    sdf_edge_regulariser(grid, alone).backward()
+    batch = torch.stack([plane, ripples, torch.ones_like(plane)]).requires_grad_(True)
+    loss = sdf_edge_regulariser(grid, batch)
+    loss.backward()
+    assert torch.allclose(batch.grad[0], alone.grad[0], rtol=1e-6, atol=0)
+    assert torch.all(batch.grad[2] == 0)
+    each = [float(sdf_edge_regulariser(grid, row[None])) for row in batch.detach()]
+    assert float(loss) == pytest.approx(sum(each), rel=1e-6)
+
+
 def test_sdf_regulariser_and_surface_vertices_against_loops_over_edges_and_tets():
     """Against the definitions, written out edge by edge and tet by tet in numpy."""
     grid = get("grid", "bcc")(resolution=8)
@@ -250,8 +267,8 @@ def test_sdf_regulariser_and_surface_vertices_against_loops_over_edges_and_tets(
                     target = float(other > 0)  # pull each end towards the other's sign
                     terms.append(np.log1p(np.exp(-abs(x))) + max(x, 0) - x * target)
         edge_terms.append(terms)
-    # the two ends' cross-entropies, each averaged over all crossing edges of the batch
-    expected = 2 * np.mean(sum(edge_terms, []))
+    # the two ends' cross-entropies averaged over each shape's crossing edges, summed
+    expected = sum(2 * np.mean(terms) for terms in edge_terms)
     got = sdf_edge_regulariser(grid, torch.from_numpy(sdf))
     assert float(got) == pytest.approx(expected, rel=1e-12)
 
