@@ -28,24 +28,30 @@ def _check_vertices(grid: TetGrid, x: torch.Tensor) -> None:
         )
 
 
-def to_lattice(grid: TetGrid, x: torch.Tensor) -> torch.Tensor:
+def to_lattice(grid: TetGrid, x: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
     """Scatter per-vertex values into the lattice.
 
     :param x: [B, V, C] values per grid vertex.
+    :param index: the grid's :func:`flat_index` on ``x``'s device, where the caller keeps it
+        (a network, as a buffer: a compiled forward that looked it up in the grid's
+        per-device tables would be recompiled once those tables exist).
     :returns: [B, C, R, R, R], zero at lattice cells that hold no vertex.
     """
     _check_vertices(grid, x)
     b, _, c = x.shape
     r = grid.resolution
-    out = x.new_zeros(b, c, r**3)
-    out = out.index_copy(2, flat_index(grid, x.device), x.transpose(1, 2))
+    index = flat_index(grid, x.device) if index is None else index
+    out = x.new_zeros(b, c, r**3).index_copy(2, index, x.transpose(1, 2))
     return out.view(b, c, r, r, r)
 
 
-def from_lattice(grid: TetGrid, lattice: torch.Tensor) -> torch.Tensor:
+def from_lattice(
+    grid: TetGrid, lattice: torch.Tensor, index: torch.Tensor | None = None
+) -> torch.Tensor:
     """Gather per-vertex values from the lattice.
 
     :param lattice: [B, C, R, R, R].
+    :param index: as for :func:`to_lattice`.
     :returns: [B, V, C] the values at each vertex's site.
     """
     r = grid.resolution
@@ -56,7 +62,8 @@ def from_lattice(grid: TetGrid, lattice: torch.Tensor) -> torch.Tensor:
         )
     b, c = lattice.shape[:2]
     flat = lattice.reshape(b, c, r**3)
-    return flat.index_select(2, flat_index(grid, lattice.device)).transpose(1, 2)
+    index = flat_index(grid, lattice.device) if index is None else index
+    return flat.index_select(2, index).transpose(1, 2)
 
 
 def site_mask(grid: TetGrid, device: torch.device | str = "cpu") -> torch.Tensor:

@@ -25,7 +25,7 @@ from torch import nn
 from md_plugins.denoisers.layers import GRID_CHANNELS, TimestepEmbedding, check_inputs, zero_init
 from mdcore.diffusion.denoiser import DenoiserConfig
 from mdcore.errors import MdError
-from mdcore.geometry.lattice import from_lattice, site_mask, to_lattice
+from mdcore.geometry.lattice import flat_index, from_lattice, site_mask, to_lattice
 from mdcore.geometry.tetgrid import TetGrid
 from mdcore.hookspecs import hookimpl
 
@@ -214,8 +214,11 @@ class UNet3D(nn.Module):
         attend = [size in cfg.attn_resolutions for size in sizes]
         emb_dim = 4 * cfg.width
         # on the default device, so that `with torch.device(...)` builds the whole network there
-        mask = site_mask(grid, torch.get_default_device()).to(torch.float32)[None, None]
+        device = torch.get_default_device()
+        mask = site_mask(grid, device).to(torch.float32)[None, None]
         self.register_buffer("mask", mask, persistent=False)  # [1, 1, R, R, R]
+        # kept, not looked up per call: a compiled forward guards on what it reads
+        self.register_buffer("sites", flat_index(grid, device), persistent=False)  # [V]
         self.embed_time = TimestepEmbedding(cfg.width, emb_dim)
         self.conv_in = nn.Conv3d(GRID_CHANNELS + 1, cfg.width, 3, padding=1)
         self.encoder, skips = _encoder(cfg, emb_dim, attend)
@@ -240,12 +243,13 @@ class UNet3D(nn.Module):
             h = stage(h, emb)
         h = self.out(self._decode(h, skips, emb))
         r = self.grid.resolution
-        return from_lattice(self.grid, h[:, :, :r, :r, :r])
+        return from_lattice(self.grid, h[:, :, :r, :r, :r], self.sites)
 
     def _lattice_input(self, x: torch.Tensor) -> torch.Tensor:
         """[B, 5, P, P, P]: the values at their sites, zeros elsewhere, and the site mask."""
         mask = self.mask.expand(x.shape[0], -1, -1, -1, -1)
-        lattice = F.pad(torch.cat([to_lattice(self.grid, x), mask], dim=1), (0, self.pad) * 3)
+        values = to_lattice(self.grid, x, self.sites)
+        lattice = F.pad(torch.cat([values, mask], dim=1), (0, self.pad) * 3)
         if self.channels_last:
             return lattice.contiguous(memory_format=torch.channels_last_3d)
         return lattice

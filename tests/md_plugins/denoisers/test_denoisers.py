@@ -216,6 +216,22 @@ def test_factory_follows_the_contract(cls):
 
 
 @pytest.mark.parametrize("cls", DENOISERS)
+def test_a_compiled_denoiser_on_a_new_device_is_compiled_once(cls):
+    """A forward that read the grid's per-device tables would fill them on its first call and
+    be recompiled on its second (seen on an H200: one recompile of the paper U-Net per
+    sampling run); the networks read their own buffers."""
+    grid = bcc_grid(8)
+    model = tiny(cls, grid).to("meta")  # a device the grid has built no tables for
+    torch._dynamo.reset()
+    compiled = torch.compile(model, backend="eager")
+    x = torch.randn(2, grid.num_verts, 4, device="meta")
+    t = torch.tensor([3, 700], device="meta")
+    compiled(x, t)
+    with torch.compiler.set_stance("fail_on_recompile"):
+        assert compiled(x, t).shape == (2, grid.num_verts, 4)
+
+
+@pytest.mark.parametrize("cls", DENOISERS)
 def test_checkpoints_hold_weights_only(cls):
     model = tiny(cls, bcc_grid(8))
     assert set(model.state_dict()) == {name for name, _ in model.named_parameters()}
