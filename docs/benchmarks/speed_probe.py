@@ -26,7 +26,7 @@ def build(res: int, preset: str, channels_last: bool, device: torch.device):
     grid = registry.get("grid", "bcc")(resolution=res)
     factory = registry.get("denoiser", "unet3d")
     model = factory(grid, factory.config_class.preset(preset)).to(device)
-    model.channels_last = channels_last
+    model.channels_last = frozenset({device.type}) if channels_last else frozenset()
     return grid, model
 
 

@@ -215,6 +215,24 @@ def test_factory_follows_the_contract(cls):
         cls(grid, other())
 
 
+def test_the_unet_computes_the_same_in_either_lattice_layout():
+    grid = bcc_grid(8)
+    model = tiny(UNet3D, grid).double()
+    x = torch.randn(2, grid.num_verts, 4, dtype=torch.float64)
+    t = torch.tensor([5, 900])
+    outputs = {}
+    for layout in (frozenset({"cpu"}), frozenset()):
+        model.channels_last = layout
+        lattice = model._lattice_input(x)
+        assert lattice.is_contiguous(memory_format=torch.channels_last_3d) == bool(layout)
+        assert lattice.is_contiguous() != bool(layout)
+        with torch.no_grad():
+            outputs[layout] = model(x, t)
+    first, second = outputs.values()
+    assert torch.allclose(first, second, rtol=1e-10, atol=1e-12)
+    assert first.abs().max() > 0.1
+
+
 @pytest.mark.parametrize("cls", DENOISERS)
 def test_a_compiled_denoiser_on_a_new_device_is_compiled_once(cls):
     """A forward that read the grid's per-device tables would fill them on its first call and
