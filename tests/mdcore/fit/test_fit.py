@@ -139,7 +139,7 @@ def test_a_fitted_sphere_is_within_a_fixed_distance_of_the_sphere(fitted_sphere)
     f, result, mesh = fitted_sphere
     step = f.grid.spacing
     # fixed bounds, measured: chamfer 0.007 steps^2 (0.21 with pass 2 skipped), every vertex
-    # within 0.43 steps of the sphere (1.05), volume 0.6% short (10% over)
+    # within 0.41 steps of the sphere (1.05), volume 0.7% short (10% over)
     assert sphere_chamfer(mesh) < 0.02 * step**2
     tm = mesh.to_trimesh()
     assert np.abs(np.linalg.norm(tm.vertices, axis=1) - RADIUS).max() < 0.6 * step
