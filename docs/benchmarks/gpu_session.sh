@@ -4,10 +4,10 @@
 # benchmarks, and ends with the tables. trimesh, if missing, is taken from wheels in .whl/.
 # Usage: bash docs/benchmarks/gpu_session.sh [sections...]
 # Sections run in the order given (put first what matters most: a lease may end mid-run);
-# default: tests peak fit quality sample train compile probe paper.
+# default: tests peak fit quality sample train compile probe probe_train paper.
 set -uo pipefail
 source docs/benchmarks/gpu_env.sh
-sections=${*:-"tests peak fit quality sample train compile probe paper"}
+sections=${*:-"tests peak fit quality sample train compile probe probe_train paper"}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 
 tests() {
@@ -31,7 +31,10 @@ print(f"bf16 matmul: {2 * 8192**3 / (times[5] * 1e-3) / 1e12:.0f} TFLOP/s")
 PY
 }
 probe() {
-  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda
+  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only conv fwd
+}
+probe_train() {
+  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only "train compiled"
 }
 train() {
   echo "## train"

@@ -1,9 +1,11 @@
 """Probe of U-Net layouts for the training and sampling speed goals (docs/benchmarks.md).
 
-Times the ``unet3d`` denoiser's forward (sampling: no autograd, batch --batch) and the full
-training step (:class:`mdcore.train.loop.Trainer`) with and without channels-last 3-D
-activations, eager and compiled, and prints one table. Run on the GPU machine by
-docs/benchmarks/gpu_session.sh (section ``probe``); on a CPU it times the same variants.
+Times, on one card: cuDNN's 3-D convolutions of the paper U-Net's finest level alone, in
+NCDHW and in NDHWC (channels-last, weights too); the ``unet3d`` denoiser's forward (sampling:
+no autograd, batch --batch) eager and compiled in both layouts, and with bf16 weights; the
+full training step (:class:`mdcore.train.loop.Trainer`) compiled in both layouts. Prints one
+table. Run on the GPU machine by docs/benchmarks/gpu_session.sh (sections ``probe``,
+``probe_train``); on a CPU it times the same variants.
 
     python docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda
 """
@@ -14,6 +16,7 @@ import argparse
 import time
 
 import torch
+import torch.nn.functional as F
 
 from md_cli.bench.table import median_ms
 from md_cli.bench.train import random_grids
@@ -21,20 +24,40 @@ from mdcore import registry
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.train.loop import TrainConfig, Trainer
 
+CL = torch.channels_last_3d
+
 
 def build(res: int, preset: str, channels_last: bool, device: torch.device):
     grid = registry.get("grid", "bcc")(resolution=res)
     factory = registry.get("denoiser", "unet3d")
     model = factory(grid, factory.config_class.preset(preset)).to(device)
     model.channels_last = frozenset({device.type}) if channels_last else frozenset()
+    if channels_last:
+        model = model.to(memory_format=CL)
     return grid, model
 
 
-def forward_ms(args, channels_last: bool, compiled: bool, device) -> float:
+def conv_ms(args, c_in: int, c_out: int, channels_last: bool, device) -> tuple[float, float]:
+    """ms and TFLOP/s of one bf16 3x3x3 convolution at the finest level, batch --batch."""
+    size = args.res
+    x = torch.randn(args.batch, c_in, size, size, size, device=device, dtype=torch.bfloat16)
+    w = torch.randn(c_out, c_in, 3, 3, 3, device=device, dtype=torch.bfloat16) * 0.02
+    if channels_last:
+        x, w = x.contiguous(memory_format=CL), w.contiguous(memory_format=CL)
+    ms = median_ms(lambda: F.conv3d(x, w, padding=1), device, 3, args.repeats)
+    flops = 2 * args.batch * size**3 * c_in * c_out * 27
+    return ms, flops / (ms * 1e-3) / 1e12
+
+
+def forward_ms(args, channels_last: bool, compiled: bool, device, bf16_weights=False) -> float:
     grid, model = build(args.res, args.preset, channels_last, device)
     model.eval()
+    if bf16_weights:
+        model = model.to(torch.bfloat16)
     run = torch.compile(model) if compiled else model
     x = random_grids(args.batch, grid.num_verts, device)
+    if bf16_weights:
+        x = x.to(torch.bfloat16)
     t = torch.randint(0, 1000, (args.batch,), device=device)
 
     def call():
@@ -61,38 +84,50 @@ def main() -> None:
     parser.add_argument("--train-batch", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--device", default="cuda")
-    parser.add_argument("--only", nargs="*", default=None, help="variant names to run")
+    parser.add_argument("--only", nargs="*", default=None, help="variant-name prefixes to run")
     args = parser.parse_args()
     device = torch.device(args.device)
+    torch.backends.cudnn.benchmark = device.type == "cuda"
     variants = {
-        "fwd bf16 eager": lambda: forward_ms(args, False, False, device),
-        "fwd bf16 eager CL": lambda: forward_ms(args, True, False, device),
-        "fwd bf16 compiled CL": lambda: forward_ms(args, True, True, device),
-        "fwd bf16 compiled": lambda: forward_ms(args, False, True, device),
-        "train fp32 eager": lambda: train_ms(args, "fp32", False, False, device),
-        "train bf16 compiled CL": lambda: train_ms(args, "bf16", True, True, device),
-        "train bf16 compiled": lambda: train_ms(args, "bf16", False, True, device),
+        "conv 128>128 NCDHW": lambda: conv_ms(args, 128, 128, False, device),
+        "conv 128>128 NDHWC": lambda: conv_ms(args, 128, 128, True, device),
+        "conv 256>128 NCDHW": lambda: conv_ms(args, 256, 128, False, device),
+        "conv 256>128 NDHWC": lambda: conv_ms(args, 256, 128, True, device),
+        "fwd eager NCDHW": lambda: forward_ms(args, False, False, device),
+        "fwd eager NDHWC": lambda: forward_ms(args, True, False, device),
+        "fwd eager NCDHW bf16w": lambda: forward_ms(args, False, False, device, True),
+        "fwd compiled NCDHW": lambda: forward_ms(args, False, True, device),
+        "fwd compiled NDHWC": lambda: forward_ms(args, True, True, device),
+        "train compiled NCDHW": lambda: train_ms(args, "bf16", False, True, device),
+        "train compiled NDHWC": lambda: train_ms(args, "bf16", True, True, device),
+        "train eager NCDHW": lambda: train_ms(args, "bf16", False, False, device),
+        "train fp32 eager NCDHW": lambda: train_ms(args, "fp32", False, False, device),
     }
     rows = []
     for name, run in variants.items():
-        if args.only and name not in args.only:
+        if args.only and not any(name.startswith(prefix) for prefix in args.only):
             continue
         began = time.perf_counter()
         try:
-            ms = run()
+            result = run()
         except torch.OutOfMemoryError:
-            ms = float("nan")
-        rows.append((name, ms, time.perf_counter() - began))
-        print(f"{name}: {ms:.1f} ms ({rows[-1][2]:.0f} s with warm-up)", flush=True)
+            result = float("nan")
+        ms, rate = result if isinstance(result, tuple) else (result, None)
+        rows.append((name, ms, rate))
+        print(f"{name}: {ms:.1f} ms ({time.perf_counter() - began:.0f} s with warm-up)", flush=True)
         if device.type == "cuda":
             torch.cuda.empty_cache()
     print(
         f"\n## probe: unet3d/{args.preset} R={args.res}, forward batch {args.batch}, "
         f"train batch {args.train_batch}, {device}"
     )
-    for name, ms, _ in rows:
-        per_shape = ms * 100 / args.batch / 1e3 if name.startswith("fwd") else None
-        extra = f"  ddim100 s/shape {per_shape:.2f}" if per_shape is not None else ""
+    for name, ms, rate in rows:
+        if rate is not None:
+            extra = f"  {rate:.0f} TFLOP/s"
+        elif name.startswith("fwd"):
+            extra = f"  ddim100 s/shape {ms * 100 / args.batch / 1e3:.2f}"
+        else:
+            extra = ""
         print(f"{name:26s} {ms:9.1f} ms{extra}")
 
 
