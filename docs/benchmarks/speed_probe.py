@@ -37,14 +37,39 @@ def build(res: int, preset: str, channels_last: bool, device: torch.device):
     return grid, model
 
 
-def conv_ms(args, c_in: int, c_out: int, channels_last: bool, device) -> tuple[float, float]:
-    """ms and TFLOP/s of one bf16 3x3x3 convolution at the finest level, batch --batch."""
+def conv_ms(args, c_in: int, c_out: int, layout: str, device) -> tuple[float, float]:
+    """ms and TFLOP/s of one bf16 3x3x3 convolution at the finest level, batch --batch.
+
+    ``layout``: NCDHW, NDHWC (weights too), or 2D: the same convolution as one 3x3 conv2d
+    over depth-stacked NHWC slices (each output slice reads its three input slices as 3C
+    channels), whose result is checked against conv3d."""
     size = args.res
     x = torch.randn(args.batch, c_in, size, size, size, device=device, dtype=torch.bfloat16)
     w = torch.randn(c_out, c_in, 3, 3, 3, device=device, dtype=torch.bfloat16) * 0.02
-    if channels_last:
+    if layout == "NCDHW":
+        run = lambda: F.conv3d(x, w, padding=1)  # noqa: E731
+    elif layout == "NDHWC":
         x, w = x.contiguous(memory_format=CL), w.contiguous(memory_format=CL)
-    ms = median_ms(lambda: F.conv3d(x, w, padding=1), device, 3, args.repeats)
+        run = lambda: F.conv3d(x, w, padding=1)  # noqa: E731
+    else:
+        x = x.contiguous(memory_format=CL)
+        # [O, C, kd, kh, kw] -> [O, kd * C, kh, kw], channels-last
+        w2 = w.permute(0, 2, 1, 3, 4).reshape(c_out, 3 * c_in, 3, 3)
+        w2 = w2.contiguous(memory_format=torch.channels_last)
+
+        def run():
+            b = x.shape[0]
+            xp = F.pad(x.permute(0, 2, 3, 4, 1), (0, 0, 0, 0, 0, 0, 1, 1))  # [B, D+2, H, W, C]
+            stacked = torch.cat([xp[:, k : k + size] for k in range(3)], dim=-1)
+            y = F.conv2d(
+                stacked.reshape(b * size, size, size, 3 * c_in).permute(0, 3, 1, 2), w2, padding=1
+            )  # [B*D, O, H, W] in NHWC memory = [B, D, H, W, O]
+            return y.permute(0, 2, 3, 1).reshape(b, size, size, size, c_out).permute(0, 4, 1, 2, 3)
+
+        ref = F.conv3d(x.float(), w.float(), padding=1)
+        error = ((run().float() - ref).norm() / ref.norm()).item()
+        print(f"conv {c_in}>{c_out} 2D: relative error {error:.1e} against fp32 conv3d")
+    ms = median_ms(run, device, 3, args.repeats)
     flops = 2 * args.batch * size**3 * c_in * c_out * 27
     return ms, flops / (ms * 1e-3) / 1e12
 
@@ -89,10 +114,12 @@ def main() -> None:
     device = torch.device(args.device)
     torch.backends.cudnn.benchmark = device.type == "cuda"
     variants = {
-        "conv 128>128 NCDHW": lambda: conv_ms(args, 128, 128, False, device),
-        "conv 128>128 NDHWC": lambda: conv_ms(args, 128, 128, True, device),
-        "conv 256>128 NCDHW": lambda: conv_ms(args, 256, 128, False, device),
-        "conv 256>128 NDHWC": lambda: conv_ms(args, 256, 128, True, device),
+        "conv 128>128 NCDHW": lambda: conv_ms(args, 128, 128, "NCDHW", device),
+        "conv 128>128 NDHWC": lambda: conv_ms(args, 128, 128, "NDHWC", device),
+        "conv 256>128 NCDHW": lambda: conv_ms(args, 256, 128, "NCDHW", device),
+        "conv 256>128 NDHWC": lambda: conv_ms(args, 256, 128, "NDHWC", device),
+        "conv 128>128 2D": lambda: conv_ms(args, 128, 128, "2D", device),
+        "conv 256>128 2D": lambda: conv_ms(args, 256, 128, "2D", device),
         "fwd eager NCDHW": lambda: forward_ms(args, False, False, device),
         "fwd eager NDHWC": lambda: forward_ms(args, True, False, device),
         "fwd eager NCDHW bf16w": lambda: forward_ms(args, False, False, device, True),
