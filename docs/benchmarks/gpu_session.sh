@@ -4,7 +4,8 @@
 # benchmarks, and ends with the tables. trimesh, if missing, is taken from wheels in .whl/.
 # Usage: bash docs/benchmarks/gpu_session.sh [sections...]
 # Sections run in the order given (put first what matters most: a lease may end mid-run);
-# default: tests peak fit quality sample train compile probe probe_train paper.
+# default: tests peak fit quality sample train compile probe probe_train paper (compile is
+# compile_train then compile_sample, which a short lease can take alone).
 set -uo pipefail
 source docs/benchmarks/gpu_env.sh
 sections=${*:-"tests peak fit quality sample train compile probe probe_train paper"}
@@ -48,15 +49,21 @@ sample() {
   md bench sample --res 64 --preset paper --sampler ddim --steps 100 --batch 16 \
       --precision bf16 --device cuda
 }
+compile_train() {
+  echo "## compiled training (recompilations logged to \$OUT/compile.log)"
+  TORCH_LOGS=recompiles md bench train --denoiser unet3d --preset paper --res 64 --batch 4 \
+      --precision bf16 --compile --steps 10 --warmup 8 --device cuda 2>>"${OUT:-/tmp}/compile.log"
+  echo "recompilations so far: $(grep -c -i recompil "${OUT:-/tmp}/compile.log")"
+}
+compile_sample() {
+  echo "## compiled sampling (recompilations logged to \$OUT/compile.log)"
+  TORCH_LOGS=recompiles md bench sample --res 64 --preset paper --sampler ddim --steps 100 \
+      --batch 16 --precision bf16 --compile --device cuda 2>>"${OUT:-/tmp}/compile.log"
+  echo "recompilations so far: $(grep -c -i recompil "${OUT:-/tmp}/compile.log")"
+}
 compile() {
-  echo "## compiled (recompilations logged to \$OUT/compile.log)"
-  export TORCH_LOGS=recompiles
-  md bench train --denoiser unet3d --preset paper --res 64 --batch 4 --precision bf16 \
-      --compile --steps 10 --warmup 8 --device cuda 2>>"${OUT:-/tmp}/compile.log"
-  md bench sample --res 64 --preset paper --sampler ddim --steps 100 --batch 16 \
-      --precision bf16 --compile --device cuda 2>>"${OUT:-/tmp}/compile.log"
-  unset TORCH_LOGS
-  echo "recompilations: $(grep -c -i recompil "${OUT:-/tmp}/compile.log")"
+  compile_train
+  compile_sample
 }
 fit() {
   echo "## fit, single and batched"
