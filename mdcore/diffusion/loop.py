@@ -125,12 +125,19 @@ def slerp(a: Array, b: Array, w: float) -> Array:
 
     High-dimensional Gaussian noise lies near a sphere; the straight line between two draws
     cuts inside it (its norm dips by up to sqrt(2) halfway), where the model never saw inputs.
-    The arc keeps the norm. The angle is taken over the whole arrays.
+    The arc keeps the norm. The angle is taken over the whole arrays; opposite arrays have
+    no one arc between them and are refused.
     """
     norms = math.sqrt(float((a * a).sum()) * float((b * b).sum()))
+    # rounding can put the cosine of (anti)parallel arrays a hair outside [-1, 1]
     theta = math.acos(min(1.0, max(-1.0, float((a * b).sum()) / norms)))
     if theta < 1e-6:  # parallel: the arc is the line, and sin(theta) would divide by ~0
         return (1 - w) * a + w * b
+    if theta > math.pi - 1e-6:
+        raise MdError(
+            "slerp between opposite arrays (b = -c a) is not defined: every half circle joins "
+            "them; interpolate between two different draws"
+        )
     # coefficients first: at w = 0 and 1 they are exactly 1 and 0, so the ends are a and b
     # themselves, bit for bit (an interpolation's end frames are then the plain samples)
     sin = math.sin(theta)

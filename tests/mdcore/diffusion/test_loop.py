@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -107,15 +109,50 @@ def test_free_last_stops_the_replacement_for_exactly_the_last_steps(name):
 
 
 def test_free_last_beyond_the_steps_says_so():
-    with pytest.raises(MdError, match="sampler has 5 steps; give 0 to 5"):
-        generate(
+    def run(free_last: int):
+        return generate(
             RecordingModel(),
             samplers(5)["ddim"],
             np.ones((B, V, C)),
             known=np.zeros((B, V, C)),
             known_mask=np.ones((1, V, 1), bool),
-            free_last=6,
+            free_last=free_last,
         )
+
+    assert np.abs(run(5)).min() > 0  # every step free: the known zeros are not held
+    with pytest.raises(MdError, match="sampler has 5 steps; give 0 to 5"):
+        run(6)
+
+
+@pytest.mark.parametrize("kind", ["numpy", "torch"])
+def test_masks_and_known_values_of_other_dtypes_are_taken_as_bool_and_x_dtype(kind):
+    data = np.random.default_rng(11)
+    x_T, known = data.standard_normal((B, V, C)), data.uniform(-1, 1, (B, V, C))
+    known_mask = data.random((1, V, C)) < 0.5
+    vertex_mask = np.array([1, 1, 0, 1, 1, 1, 0], bool)
+    as_kind = torch.from_numpy if kind == "torch" else np.asarray
+
+    def run(vertex, known_values, mask):
+        return generate(
+            lambda x, t: 0.3 * x + 0.01 * x.sum(),  # every entry sees every other
+            samplers(6)["ddpm"],
+            as_kind(x_T),
+            vertex_mask=vertex,
+            known=known_values,
+            known_mask=mask,
+            generator=torch.Generator().manual_seed(3)
+            if kind == "torch"
+            else np.random.default_rng(3),
+        )
+
+    expected = run(as_kind(vertex_mask), as_kind(known), as_kind(known_mask))
+    # 0/1 integer masks, and known values as float32 (rounded) for float64 x
+    rounded = known.astype(np.float32)
+    got = run(vertex_mask.astype(np.int64), rounded, known_mask.astype(np.float32))
+    assert got.dtype == expected.dtype
+    exact = run(as_kind(vertex_mask), rounded.astype(np.float64), as_kind(known_mask))
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(exact))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(expected), atol=1e-6)
 
 
 def test_vertex_mask_keeps_padding_at_zero():
@@ -164,7 +201,7 @@ def test_progress_is_called_once_a_step():
     [
         ({"known": np.zeros((B, V, C))}, "pass both or neither"),
         ({"known_mask": np.ones((1, V, 1), bool)}, "pass both or neither"),
-        ({"vertex_mask": np.ones(V + 1, bool)}, "V = 7"),
+        ({"vertex_mask": np.ones(V + 1, bool)}, r"has 8 entries but x_T \[B, V, C\] has V = 7"),
     ],
 )
 def test_bad_conditioning_says_what_to_fix(options, hint):
@@ -193,6 +230,24 @@ def test_slerp_follows_the_arc_between_its_ends():
     half = slerp(torch.from_numpy(a), torch.from_numpy(b), 0.5)
     np.testing.assert_allclose(half.numpy(), np.sqrt(0.5) * (a + b), atol=1e-15)
     np.testing.assert_allclose(slerp(a, 3 * a, 0.5), 2 * a)
+
+
+def test_slerp_between_ends_at_45_degrees():
+    a = np.array([1.0, 0.0, 0.0])
+    b = np.array([1.0, 1.0, 0.0])
+    coefficient = math.sin(math.pi / 8) / math.sin(math.pi / 4)
+    np.testing.assert_allclose(slerp(a, b, 0.5), coefficient * (a + b), atol=1e-15)
+    np.testing.assert_allclose(slerp(2 * a, b, 0.5), coefficient * (2 * a + b), atol=1e-15)
+
+
+def test_slerp_of_nearly_parallel_and_of_opposite_arrays():
+    # seed 5: the cosine of a and 3a rounds to 1 + 2e-16, outside acos's domain
+    a = np.random.default_rng(5).standard_normal(7)
+    b = 3 * a
+    assert float((a * b).sum()) / math.sqrt(float((a * a).sum()) * float((b * b).sum())) > 1
+    np.testing.assert_allclose(slerp(a, b, 0.25), 1.5 * a, rtol=1e-12)
+    with pytest.raises(MdError, match="opposite arrays"):
+        slerp(a, -3 * a, 0.5)
 
 
 def test_slerp_ends_are_its_inputs_bit_for_bit():
