@@ -44,6 +44,13 @@ SCOPE = {
     "mdcore/records/record.py": ["x_save_record*", "x_load_record*", "x__state_problem*"],
     "mdcore/fit/fitter.py": ["x_sdf_edge_regulariser*", "x_surface_vertices*"],
     "mdcore/geometry/surface_points.py": ["x_chamfer*", "x_one_sided*", "x_sample_surface_*"],
+    "mdcore/diffusion/schedule.py": ["x_*", "xǁNoiseScheduleǁ*"],
+    "mdcore/diffusion/arrays.py": ["x_*"],
+    "mdcore/diffusion/sampler.py": ["x_*", "xǁSamplerBaseǁ*"],
+    "mdcore/diffusion/loop.py": ["x_*"],
+    "md_plugins/samplers/ddpm.py": ["xǁDDPMSamplerǁ*"],
+    "md_plugins/samplers/ddim.py": ["xǁDDIMSamplerǁ*"],
+    "md_plugins/samplers/euler_maruyama.py": ["xǁEulerMaruyamaSamplerǁ*"],
 }
 
 #: the tests mutmut may run: the fast, targeted ones of those modules (the stats run finds
@@ -60,6 +67,12 @@ TESTS = [
     "tests/mdcore/records/test_records.py",
     "tests/mdcore/records/test_record_properties.py",
     "tests/mdcore/fit/test_fit.py",
+    "tests/mdcore/diffusion/test_schedule.py",
+    "tests/mdcore/diffusion/test_loop.py",
+    "tests/mdcore/diffusion/test_arrays.py",
+    "tests/mdcore/diffusion/test_completion.py",
+    "tests/mdcore/diffusion/test_interpolation.py",
+    "tests/md_plugins/samplers/test_samplers.py",
 ]
 #: too slow to run per mutant (a minute each); the fit's bounds are checked by the others
 DESELECT = ["tests/mdcore/fit/test_fit.py::test_fitting_four_times_longer_is_not_worse"]

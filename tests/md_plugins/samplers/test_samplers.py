@@ -137,6 +137,27 @@ def test_the_last_step_adds_no_noise(name):
     )
 
 
+@pytest.mark.parametrize("name", SAMPLERS)
+def test_every_sampler_clips_the_predicted_x0_unless_told_not_to(name):
+    default, unclipped = make(name, 50), make(name, 50, clip_x0=False)
+    t = int(default.timesteps[30])
+    x, eps, z = case(10)
+    eps = 4 * eps  # far from the data: the predicted x0 leaves [-1, 1]
+    x0 = SCHEDULE.eps_to_x0(x, t, eps)
+    assert np.abs(x0).max() > 1
+    implied = SCHEDULE.x0_to_eps(x, t, np.clip(x0, -1, 1))
+    clipped = default.step(eps, t, x, noise=z)
+    np.testing.assert_allclose(clipped, unclipped.step(implied, t, x, noise=z), rtol=1e-9)
+    assert np.abs(clipped - unclipped.step(eps, t, x, noise=z)).max() > 1e-3
+
+
+@pytest.mark.parametrize("name", SAMPLERS)
+def test_the_timesteps_cannot_be_edited_in_place(name):
+    labels = make(name, 10).timesteps
+    with pytest.raises(ValueError, match="read-only"):
+        labels[0] = 5
+
+
 @pytest.mark.parametrize("name", STOCHASTIC)
 def test_noise_of_the_wrong_shape_is_refused(name):
     x, eps, noise = case(4)

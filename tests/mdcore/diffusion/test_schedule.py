@@ -132,6 +132,7 @@ def test_timesteps_outside_the_labels_are_refused(t):
     [
         ({"kind": "sigmoid"}, "linear, cosine"),
         ({"num_timesteps": 0}, "at least 1"),
+        ({"beta_start": 0.0}, "0 < beta_start"),
         ({"num_timesteps": 10.0}, "integer"),
         ({"beta_start": 0.03}, "beta_start <= beta_end"),
         ({"beta_end": 1.0}, "beta_end < 1"),
@@ -141,6 +142,22 @@ def test_timesteps_outside_the_labels_are_refused(t):
 def test_bad_fields_say_what_to_fix(fields, hint):
     with pytest.raises(MdError, match=hint):
         NoiseSchedule(**fields)
+
+
+def test_the_edge_cases_of_the_fields_are_schedules():
+    one = NoiseSchedule(num_timesteps=1)
+    assert one.alphas_cumprod.tolist() == [1 - 1e-4]
+    constant = NoiseSchedule(beta_start=0.01, beta_end=0.01, num_timesteps=3)
+    np.testing.assert_allclose(constant.alphas_cumprod, 0.99 ** np.arange(1, 4), rtol=1e-14)
+
+
+@pytest.mark.parametrize("t", [-2, T])
+def test_alpha_bar_takes_the_labels_and_minus_one(t):
+    schedule = NoiseSchedule()
+    assert schedule.alpha_bar(-1) == 1.0
+    assert schedule.alpha_bar(T - 1) == schedule.alphas_cumprod[-1]
+    with pytest.raises(MdError, match=rf"timestep {t} is outside \[-1, 1000\)"):
+        schedule.alpha_bar(t)
 
 
 def test_to_dict_round_trips_through_json():
@@ -153,7 +170,7 @@ def test_to_dict_round_trips_through_json():
 def test_from_dict_names_unknown_keys():
     with pytest.raises(MdError, match=r"unknown noise schedule key\(s\) betas, steps"):
         NoiseSchedule.from_dict({"kind": "linear", "steps": 10, "betas": []})
-    with pytest.raises(MdError, match="mapping"):
+    with pytest.raises(MdError, match="mapping.*; got list"):
         NoiseSchedule.from_dict(["linear"])
 
 
