@@ -54,7 +54,8 @@ SCOPE = {
 }
 
 #: the tests mutmut may run: the fast, targeted ones of those modules (the stats run finds
-#: which of them reach each function)
+#: which of them reach each function); not completion and interpolation, which train a
+#: network and render, so that every surviving rendering mutant would run them
 TESTS = [
     "tests/mdcore/geometry/test_lattice.py",
     "tests/mdcore/geometry/test_marching_tets_numpy.py",
@@ -70,8 +71,6 @@ TESTS = [
     "tests/mdcore/diffusion/test_schedule.py",
     "tests/mdcore/diffusion/test_loop.py",
     "tests/mdcore/diffusion/test_arrays.py",
-    "tests/mdcore/diffusion/test_completion.py",
-    "tests/mdcore/diffusion/test_interpolation.py",
     "tests/md_plugins/samplers/test_samplers.py",
 ]
 #: too slow to run per mutant (a minute each); the fit's bounds are checked by the others

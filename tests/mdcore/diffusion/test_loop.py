@@ -232,12 +232,14 @@ def test_slerp_follows_the_arc_between_its_ends():
     np.testing.assert_allclose(slerp(a, 3 * a, 0.5), 2 * a)
 
 
-def test_slerp_between_ends_at_45_degrees():
+@pytest.mark.parametrize("degrees", [45, 135, 179])
+def test_slerp_halfway_between_ends_at_an_angle(degrees):
+    theta = math.radians(degrees)
     a = np.array([1.0, 0.0, 0.0])
-    b = np.array([1.0, 1.0, 0.0])
-    coefficient = math.sin(math.pi / 8) / math.sin(math.pi / 4)
-    np.testing.assert_allclose(slerp(a, b, 0.5), coefficient * (a + b), atol=1e-15)
-    np.testing.assert_allclose(slerp(2 * a, b, 0.5), coefficient * (2 * a + b), atol=1e-15)
+    b = np.array([math.cos(theta), math.sin(theta), 0.0])
+    coefficient = math.sin(theta / 2) / math.sin(theta)
+    np.testing.assert_allclose(slerp(a, b, 0.5), coefficient * (a + b), atol=1e-14)
+    np.testing.assert_allclose(slerp(2 * a, b, 0.5), coefficient * (2 * a + b), atol=1e-14)
 
 
 def test_slerp_of_nearly_parallel_and_of_opposite_arrays():
