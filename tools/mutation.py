@@ -1,6 +1,6 @@
 """``make mutation``: mutmut on md's numeric core, in a throw-away copy of the tree.
 
-By hand, not in CI: about 20 minutes on one core. The copy lays each import package out
+By hand, not in CI: about 25 minutes on one core. The copy lays each import package out
 under its import name (``plugins/`` as ``md_plugins/`` and so on), so that mutmut's module
 names (taken from file paths) are the ones the code is imported as; nothing in the working
 tree is touched. Each mutant runs only the tests that reached its function (mutmut's stats
