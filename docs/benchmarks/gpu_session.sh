@@ -49,17 +49,19 @@ sample() {
   md bench sample --res 64 --preset paper --sampler ddim --steps 100 --batch 16 \
       --precision bf16 --device cuda
 }
-compile_train() {
-  echo "## compiled training (recompilations logged to \$OUT/compile.log)"
-  TORCH_LOGS=recompiles md bench train --denoiser unet3d --preset paper --res 64 --batch 4 \
-      --precision bf16 --compile --steps 10 --warmup 8 --device cuda 2>>"${OUT:-/tmp}/compile.log"
+compiled() {  # md bench VERB ARGS... --compile, its recompilations logged to $OUT/compile.log
+  TORCH_LOGS=recompiles md bench "$@" --compile 2>>"${OUT:-/tmp}/compile.log"
   echo "recompilations so far: $(grep -c -i recompil "${OUT:-/tmp}/compile.log")"
 }
+compile_train() {
+  echo "## compiled training"
+  compiled train --denoiser unet3d --preset paper --res 64 --batch 4 --precision bf16 \
+      --steps 10 --warmup 8 --device cuda
+}
 compile_sample() {
-  echo "## compiled sampling (recompilations logged to \$OUT/compile.log)"
-  TORCH_LOGS=recompiles md bench sample --res 64 --preset paper --sampler ddim --steps 100 \
-      --batch 16 --precision bf16 --compile --device cuda 2>>"${OUT:-/tmp}/compile.log"
-  echo "recompilations so far: $(grep -c -i recompil "${OUT:-/tmp}/compile.log")"
+  echo "## compiled sampling"
+  compiled sample --res 64 --preset paper --sampler ddim --steps 100 --batch 16 \
+      --precision bf16 --device cuda
 }
 compile() {
   compile_train
