@@ -54,19 +54,25 @@ def record_state(path: Path) -> torch.Tensor:
     return torch.cat([record.sdf[:, None], record.deform], 1)
 
 
-def sample_run(run: Path, n: int, config, condition=None) -> list:
-    """``n`` samples of the run's EMA network on the CPU (mdcore.diffusion.sampling.sample)."""
-    from mdcore.diffusion.sampling import sample
+def on_run(run: Path, generate, *args, **kwargs):
+    """``generate(model, grid, schedule, *args, ...)`` with the run's EMA network on the CPU;
+    ``generate`` is mdcore.diffusion's sample or interpolate."""
     from mdcore.train.checkpoint import load_checkpoint
 
     checkpoint = load_checkpoint(run, "cpu")
-    return sample(
+    return generate(
         checkpoint.model,
         checkpoint.grid,
         checkpoint.schedule,
-        n,
-        config,
+        *args,
         deform_scale=checkpoint.config.deform_scale,
         device=torch.device("cpu"),
-        condition=condition,
+        **kwargs,
     )
+
+
+def sample_run(run: Path, n: int, config, condition=None) -> list:
+    """``n`` samples of the run's EMA network on the CPU (mdcore.diffusion.sampling.sample)."""
+    from mdcore.diffusion.sampling import sample
+
+    return on_run(run, sample, n, config, condition=condition)

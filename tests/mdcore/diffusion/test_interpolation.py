@@ -11,24 +11,13 @@ from mdcore.diffusion.generation import seeded_noise
 from mdcore.diffusion.interpolation import frame_noises, interpolate
 from mdcore.diffusion.sampling import SampleConfig
 from mdcore.errors import MdError
-from mdcore.train.checkpoint import load_checkpoint
-from tests.runs import sample_run
+from tests.runs import on_run, sample_run
 
 SEEDS = (3, 5)
 
 
 def run_frames(run, frames: int, **options):
-    checkpoint = load_checkpoint(run, "cpu")
-    return interpolate(
-        checkpoint.model,
-        checkpoint.grid,
-        checkpoint.schedule,
-        SEEDS,
-        frames,
-        SampleConfig(steps=4, cleanup=None, **options),
-        deform_scale=checkpoint.config.deform_scale,
-        device=torch.device("cpu"),
-    )
+    return on_run(run, interpolate, SEEDS, frames, SampleConfig(steps=4, cleanup=None, **options))
 
 
 def plain_sample(run, seed: int):
