@@ -13,7 +13,7 @@ from md_cli.options import component_option, device_option
 from md_cli.progress import shape_bar
 from mdcore import registry
 from mdcore.atomic import ensure_folder
-from mdcore.fit.config import PRESETS, fit_config
+from mdcore.fit.config import PRESETS, fit_config, parse_settings
 from mdcore.fit.dataset import (
     FitInterrupted,
     FitStopped,
@@ -49,10 +49,30 @@ def _default_shard() -> str:
 )
 @click.option("--iters", type=click.IntRange(2), help="Steps of both passes together.")
 @click.option("--init", type=click.Choice(["winding", "random"]), help="SDF initialisation.")
+@click.option(
+    "--set",
+    "settings",
+    multiple=True,
+    metavar="FIELD=VALUE",
+    help="Any FitConfig setting, e.g. --set w_normal=2 --set sdf_reg=0.1,0.005 (docs/fitting.md).",
+)
 @click.option("--shard", default=None, help="i/n: take every n-th shape from the i-th.")
 @click.option("--preview/--no-preview", default=True, help="Write preview.png of a few shapes.")
 def command(
-    inputs, out, grid, res, preset, renderer, extractor, device, batch, iters, init, shard, preview
+    inputs,
+    out,
+    grid,
+    res,
+    preset,
+    renderer,
+    extractor,
+    device,
+    batch,
+    iters,
+    init,
+    settings,
+    shard,
+    preview,
 ) -> None:
     """Fit a tet grid to each mesh in INPUTS (files or folders, searched recursively).
 
@@ -65,15 +85,19 @@ def command(
     Example:
       md shapes --family chair --n 20 --out chairs
       md fit chairs --out chair-grids --res 32 --batch 4
+      md fit chairs --out chair-grids --set w_normal=2 --set sdf_reg=0.1,0.005
       md fit shapenet/03001627 --out grids --device cuda --batch 16 --shard 0/4
     """
     run_device = device
+    overrides = parse_settings(settings)
+    if init:
+        overrides["init"] = init
+    config = fit_config(preset, iters=iters, **overrides)
     take = Shard.parse(shard or _default_shard())
     sources = find_sources(inputs)
-    ensure_folder(out)  # a file or an unwritable folder fails now, not after the first fit
     grid_name = registry.pick("grid", grid, device)
     tet_grid = registry.get("grid", grid_name)(resolution=int(res) if res.isdigit() else res)
-    config = fit_config(preset, init=init, iters=iters)
+    ensure_folder(out)  # a file or an unwritable folder fails now, not after the first fit
     fitter = make_fitter(tet_grid, config, run_device, renderer=renderer, extractor=extractor)
     try:
         summary = _fit(sources, out, fitter, batch, take)

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+import math
+from dataclasses import asdict, dataclass, fields, replace
 
 from mdcore.errors import MdError
 from mdcore.geometry.tetgrid import DEFAULT_DEFORM_SCALE
@@ -78,7 +79,60 @@ def fit_config(preset: str = "default", *, iters: int | None = None, **overrides
     config = replace(PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None})
     if config.init not in ("winding", "random"):
         raise MdError(f"unknown --init {config.init!r}; use winding or random")
+    _check_ranges(config)
     if iters is not None:
         first = round(iters * config.iters_sdf / (config.iters_sdf + config.iters_offsets))
         config = replace(config, iters_sdf=first, iters_offsets=iters - first)
     return config
+
+
+#: settings that must be above zero; every other number must not be below it
+_POSITIVE = ("views", "view_bank", "image_size", "camera_fov_deg", "chamfer_points", "eval_points")
+
+
+def _check_ranges(config: FitConfig) -> None:
+    for name, value in asdict(config).items():
+        for number in value if isinstance(value, tuple) else (value,):
+            if isinstance(number, bool) or not isinstance(number, int | float):
+                continue
+            if not math.isfinite(number):
+                raise MdError(f"fit setting {name}={number}: must be a finite number")
+            if number < 0 or (number == 0 and name in _POSITIVE):
+                bound = "above 0" if name in _POSITIVE else "0 or more"
+                raise MdError(f"fit setting {name}={number}: must be {bound}")
+
+
+def parse_settings(pairs: tuple[str, ...] | list[str]) -> dict:
+    """``FIELD=VALUE`` strings (``md fit --set``) as FitConfig overrides, each value read as
+    its field's type: ``w_normal=2``, ``offsets_in_pass1=true``, ``sdf_reg=0.1,0.005``."""
+    defaults = FitConfig()
+    known = {f.name for f in fields(FitConfig)}
+    settings = {}
+    for pair in pairs:
+        name, sep, text = pair.partition("=")
+        name = name.strip()
+        if not sep:
+            raise MdError(f"--set {pair!r}: write FIELD=VALUE, e.g. --set w_normal=2")
+        if name not in known:
+            raise MdError(f"--set {name}: no such fit setting; known: {', '.join(sorted(known))}")
+        settings[name] = _parse_value(name, text.strip(), getattr(defaults, name))
+    return settings
+
+
+def _parse_value(name: str, text: str, default):
+    kind = type(default)
+    try:
+        if kind is bool:
+            if text.lower() not in _BOOLS:
+                raise ValueError
+            return _BOOLS[text.lower()]
+        if kind is tuple:
+            return tuple(type(d)(v) for d, v in zip(default, text.split(","), strict=True))
+        return kind(text)
+    except ValueError:
+        expected = f"{len(default)} comma-separated numbers" if kind is tuple else _EXPECTED[kind]
+        raise MdError(f"--set {name}={text}: expected {expected}") from None
+
+
+_BOOLS = {"true": True, "1": True, "false": False, "0": False}
+_EXPECTED = {bool: "true or false", int: "a whole number", float: "a number"}

@@ -17,6 +17,7 @@ from click.testing import CliRunner
 
 from md_cli.main import build_cli
 from mdcore.geometry.mesh_io import load_trimesh, save_mesh
+from mdcore.records.record import load_record
 
 FAST = ["--res", "8", "--preset", "fast", "--iters", "6", "--device", "cpu", "--no-preview"]
 
@@ -190,12 +191,34 @@ def test_out_that_is_a_file_is_refused_before_any_work(cli, tmp_path):
         (["--device", "meta"], "Error: --device meta: md runs on cpu or cuda; use auto, cpu"),
         (["--res", "100000"], "Error: bcc resolution 100000 is above the limit of 256: its "),
         (["--res", "abc"], "Error: unknown bcc resolution 'abc'"),
+        (["--set", "w_normal"], "Error: --set 'w_normal': write FIELD=VALUE"),
+        (["--set", "w_nrmal=2"], "Error: --set w_nrmal: no such fit setting; known: camera_"),
+        (["--set", "w_normal=abc"], "Error: --set w_normal=abc: expected a number"),
+        (["--set", "views=2.5"], "Error: --set views=2.5: expected a whole number"),
+        (["--set", "sdf_reg=0.1"], "Error: --set sdf_reg=0.1: expected 2 comma-separated"),
+        (["--set", "offsets_in_pass1=yes"], "Error: --set offsets_in_pass1=yes: expected true"),
+        (["--set", "lr_sdf=-1"], "Error: fit setting lr_sdf=-1.0: must be 0 or more"),
+        (["--set", "views=0"], "Error: fit setting views=0: must be above 0"),
+        (["--set", "w_depth=nan"], "Error: fit setting w_depth=nan: must be a finite number"),
+        (["--set", "sdf_reg=0.1,-1"], "Error: fit setting sdf_reg=-1.0: must be 0 or more"),
     ],
 )
 def test_bad_options_are_one_line(cli, tmp_path, args, error):
     result = invoke(cli, "fit", str(boxes(tmp_path / "s", 1)), "--out", str(tmp_path / "o"), *args)
     assert result.exit_code != 0
     assert result.output.startswith(error) and len(result.output.splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_set_reaches_the_fit_and_its_record(cli, tmp_path):
+    settings = ["--set", "sdf_reg=0.2,0.01", "--set", "offsets_in_pass1=true", "--set", "views=3"]
+    out = tmp_path / "o"
+    result = invoke(cli, "fit", str(boxes(tmp_path / "s", 1)), "--out", str(out), *FAST, *settings)
+    assert result.exit_code == 0, result.output
+    (line,) = [json.loads(x) for x in (out / "manifest.jsonl").read_text().splitlines()]
+    config = load_record(out / line["record"]).metadata["fit_config"]
+    assert config["sdf_reg"] == [0.2, 0.01] and config["offsets_in_pass1"] is True
+    assert config["views"] == 3 and config["iters_sdf"] + config["iters_offsets"] == 6
 
 
 def test_a_full_disk_mid_run_keeps_the_records_and_prints_the_summary(cli, tmp_path, monkeypatch):
