@@ -61,6 +61,22 @@ def component_option(kind: str, flag: str | None = None, **kwargs):
     )
 
 
+def _to_fit_settings(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -> dict:
+    from mdcore.fit.config import parse_settings
+
+    return parse_settings(value)
+
+
+#: ``--set FIELD=VALUE`` of md fit and md bench fit; the command receives FitConfig overrides
+fit_settings_option = click.option(
+    "--set",
+    "settings",
+    multiple=True,
+    metavar="FIELD=VALUE",
+    callback=_to_fit_settings,
+    help="Any FitConfig setting, e.g. --set w_normal=2 --set sdf_reg=0.1,0.005 (docs/fitting.md).",
+)
+
 #: the options every verb that writes generated meshes shares (md sample, complete, interpolate)
 mesh_format_option = click.option(
     "--format",

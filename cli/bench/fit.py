@@ -10,7 +10,7 @@ import time
 import click
 
 from md_cli.bench.table import sync, text_table
-from md_cli.options import ManyValues, component_option, device_option
+from md_cli.options import ManyValues, component_option, device_option, fit_settings_option
 from md_cli.progress import shape_bar
 from mdcore import registry
 from mdcore.eval.surface_quality import surface_quality
@@ -62,6 +62,7 @@ def _fit_all(fitter, meshes, config: FitConfig, batch: int, device, bar, points:
     type=click.Choice(["winding", "random"]),
     help="SDF initialisation [default: the preset's]",
 )
+@fit_settings_option
 @click.option("--points", default=30_000, show_default=True, help="samples per surface for NC, F")
 @component_option("grid")
 @device_option
@@ -69,7 +70,20 @@ def _fit_all(fitter, meshes, config: FitConfig, batch: int, device, bar, points:
 @component_option("extractor")
 @click.option("--seed", default=0, show_default=True)
 def command(
-    res, count, batch, iters, family, preset, init, points, grid, device, renderer, extractor, seed
+    res,
+    count,
+    batch,
+    iters,
+    family,
+    preset,
+    init,
+    settings,
+    points,
+    grid,
+    device,
+    renderer,
+    extractor,
+    seed,
 ) -> None:
     """Fit N procedural shapes per setting; print seconds per shape and the fit quality.
 
@@ -85,8 +99,11 @@ def command(
       md bench fit --res 32 64 --n 8
       md bench fit --res 32 --n 3 --batch 3 --iters 80 160 320 640
       md bench fit --res 16 --n 2 --batch 2 --init random --iters 160 640
+      md bench fit --res 32 --n 3 --batch 3 --set sdf_reg=0.1,0.005
       md bench fit --res 64 --n 32 --batch 1 16 --device cuda
     """
+    overrides = {"init": init, **settings}
+    fit_config(preset, **overrides)  # a bad setting fails before the shapes are made
     grid_name = registry.pick("grid", grid, device)
     meshes = procedural_meshes(family, count, seed)
     lengths = iters or (None,)
@@ -95,12 +112,12 @@ def command(
     with shape_bar(len(res) * len(batch) * len(lengths) * count, "bench fit") as bar:
         for r in res:
             tet_grid = registry.get("grid", grid_name)(resolution=r)
-            warm = fit_config(preset, iters_sdf=2, iters_offsets=2)
+            warm = fit_config(preset, **{**overrides, "iters_sdf": 2, "iters_offsets": 2})
             make_fitter(tet_grid, warm, device, renderer, extractor).fit(
                 [make_target(meshes[0], warm, device)]
             )
             for length in lengths:
-                config = fit_config(preset, iters=length, init=init)
+                config = fit_config(preset, iters=length, **overrides)
                 fitter = make_fitter(tet_grid, config, device, renderer, extractor)
                 for b in batch:
                     seconds, cds, cd0s, quality = _fit_all(

@@ -9,11 +9,11 @@ from pathlib import Path
 import click
 from tqdm import tqdm
 
-from md_cli.options import component_option, device_option
+from md_cli.options import component_option, device_option, fit_settings_option
 from md_cli.progress import shape_bar
 from mdcore import registry
 from mdcore.atomic import ensure_folder
-from mdcore.fit.config import PRESETS, fit_config, parse_settings
+from mdcore.fit.config import PRESETS, fit_config
 from mdcore.fit.dataset import (
     FitInterrupted,
     FitStopped,
@@ -49,13 +49,7 @@ def _default_shard() -> str:
 )
 @click.option("--iters", type=click.IntRange(2), help="Steps of both passes together.")
 @click.option("--init", type=click.Choice(["winding", "random"]), help="SDF initialisation.")
-@click.option(
-    "--set",
-    "settings",
-    multiple=True,
-    metavar="FIELD=VALUE",
-    help="Any FitConfig setting, e.g. --set w_normal=2 --set sdf_reg=0.1,0.005 (docs/fitting.md).",
-)
+@fit_settings_option
 @click.option("--shard", default=None, help="i/n: take every n-th shape from the i-th.")
 @click.option("--preview/--no-preview", default=True, help="Write preview.png of a few shapes.")
 def command(
@@ -89,10 +83,7 @@ def command(
       md fit shapenet/03001627 --out grids --device cuda --batch 16 --shard 0/4
     """
     run_device = device
-    overrides = parse_settings(settings)
-    if init:
-        overrides["init"] = init
-    config = fit_config(preset, iters=iters, **overrides)
+    config = fit_config(preset, iters=iters, **{"init": init, **settings})
     take = Shard.parse(shard or _default_shard())
     sources = find_sources(inputs)
     grid_name = registry.pick("grid", grid, device)

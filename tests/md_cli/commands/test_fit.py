@@ -166,6 +166,18 @@ def test_bench_fit_prints_a_row_per_setting(cli):
     assert long[2] < short[2] and long[5] > short[5] and long[6] > short[6]
 
 
+def test_bench_fit_takes_set_and_refuses_a_bad_one_before_fitting(cli):
+    args = ["bench", "fit", "--res", "8", "--n", "1", "--preset", "fast", "--device", "cpu"]
+    lengths = ["--set", "iters_sdf=2", "--set", "iters_offsets=3", "--points", "500"]
+    result = invoke(cli, *args, *lengths)
+    assert result.exit_code == 0, result.output
+    (row,) = result.stdout.strip().splitlines()[1:]
+    assert row.split()[2] == "2+3=5"
+    bad = invoke(cli, *args, "--set", "image_size=0")
+    assert bad.exit_code == 1
+    assert bad.output == "Error: fit setting image_size=0: must be above 0\n"
+
+
 # hostile input: each is one line naming the path and the fix, never a traceback ----------
 
 
