@@ -1,9 +1,11 @@
 """Probe of U-Net layouts for the training and sampling speed goals (docs/benchmarks.md).
 
 Times, on one card: cuDNN's 3-D convolutions of the paper U-Net's finest level alone, in
-NCDHW and in NDHWC (channels-last, weights too); the ``unet3d`` denoiser's forward (sampling:
-no autograd, batch --batch) eager and compiled in both layouts, and with bf16 weights; the
-full training step (:class:`mdcore.train.loop.Trainer`) compiled in both layouts. Prints one
+NCDHW, in NDHWC (channels-last, weights too) and as conv2d over depth slices (two ways); the
+``unet3d`` denoiser's forward (sampling: no autograd, batch --batch) eager and compiled in
+both layouts, with bf16 weights, and compiled with its 3x3x3 convolutions as depth-slice
+conv2d; the full training step (:class:`mdcore.train.loop.Trainer`) compiled in both
+layouts. Prints one
 table. Run on the GPU machine by docs/benchmarks/gpu_session.sh (sections ``probe``,
 ``probe_train``); on a CPU it times the same variants.
 
@@ -37,12 +39,60 @@ def build(res: int, preset: str, channels_last: bool, device: torch.device):
     return grid, model
 
 
+def slices_in(x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """conv3d(x, w, padding=1) as one 3x3 conv2d over depth slices, each output slice reading
+    its three input slices as 3C channels (the input stacked: 3x its memory). NDHWC in and out.
+    :param x: [B, C, D, H, W]. :param w: [O, C, 3, 3, 3]. :returns: [B, O, D, H, W]."""
+    b, c, d, h, wd = x.shape
+    o = w.shape[0]
+    xp = F.pad(x.permute(0, 2, 3, 4, 1), (0, 0, 0, 0, 0, 0, 1, 1))  # [B, D+2, H, W, C]
+    stacked = torch.cat([xp[:, k : k + d] for k in range(3)], dim=-1)  # [B, D, H, W, 3C]
+    w2 = w.permute(0, 2, 1, 3, 4).reshape(o, 3 * c, 3, 3)  # [O, kd * C, kh, kw]
+    y = F.conv2d(
+        stacked.reshape(b * d, h, wd, 3 * c).permute(0, 3, 1, 2),
+        w2.contiguous(memory_format=torch.channels_last),
+        bias,
+        padding=1,
+    )  # [B*D, O, H, W], NHWC in memory
+    return y.permute(0, 2, 3, 1).reshape(b, d, h, wd, o).permute(0, 4, 1, 2, 3)
+
+
+def slices_out(x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """conv3d(x, w, padding=1) as one 3x3 conv2d of 3O outputs over every padded depth slice,
+    output slice d summing the k-th third of slice d+k (the output stacked: one wider GEMM,
+    N = 3O). NDHWC in and out. Shapes as :func:`slices_in`."""
+    b, c, d, h, wd = x.shape
+    o = w.shape[0]
+    xp = F.pad(x.permute(0, 2, 3, 4, 1), (0, 0, 0, 0, 0, 0, 1, 1))  # [B, D+2, H, W, C]
+    w2 = w.permute(2, 0, 1, 3, 4).reshape(3 * o, c, 3, 3)  # [kd * O, C, kh, kw]
+    z = F.conv2d(
+        xp.reshape(b * (d + 2), h, wd, c).permute(0, 3, 1, 2),
+        w2.contiguous(memory_format=torch.channels_last),
+        padding=1,
+    )  # [B*(D+2), 3O, H, W], NHWC in memory
+    z = z.permute(0, 2, 3, 1).reshape(b, d + 2, h, wd, 3, o)
+    y = z[:, 0:d, ..., 0, :] + z[:, 1 : d + 1, ..., 1, :] + z[:, 2 : d + 2, ..., 2, :]
+    if bias is not None:
+        y = y + bias
+    return y.permute(0, 4, 1, 2, 3)  # [B, O, D, H, W], NDHWC in memory
+
+
+SLICES = {"2Din": slices_in, "2Dout": slices_out}
+
+
+def use_slices(model: torch.nn.Module, how: str) -> None:
+    """Every 3x3x3 stride-1 convolution of ``model`` runs as ``SLICES[how]`` (same weights)."""
+    for module in model.modules():
+        conv = isinstance(module, torch.nn.Conv3d) and module.kernel_size == (3, 3, 3)
+        if conv and module.stride == (1, 1, 1):
+            module.forward = lambda x, m=module: SLICES[how](x, m.weight, m.bias)
+
+
 def conv_ms(args, c_in: int, c_out: int, layout: str, device) -> tuple[float, float]:
     """ms and TFLOP/s of one bf16 3x3x3 convolution at the finest level, batch --batch.
 
-    ``layout``: NCDHW, NDHWC (weights too), or 2D: the same convolution as one 3x3 conv2d
-    over depth-stacked NHWC slices (each output slice reads its three input slices as 3C
-    channels), whose result is checked against conv3d."""
+    ``layout``: NCDHW, NDHWC (weights too), or one of :data:`SLICES` (conv2d over depth
+    slices, NDHWC), whose result is checked against fp32 conv3d."""
     size = args.res
     x = torch.randn(args.batch, c_in, size, size, size, device=device, dtype=torch.bfloat16)
     w = torch.randn(c_out, c_in, 3, 3, 3, device=device, dtype=torch.bfloat16) * 0.02
@@ -53,30 +103,22 @@ def conv_ms(args, c_in: int, c_out: int, layout: str, device) -> tuple[float, fl
         run = lambda: F.conv3d(x, w, padding=1)  # noqa: E731
     else:
         x = x.contiguous(memory_format=CL)
-        # [O, C, kd, kh, kw] -> [O, kd * C, kh, kw], channels-last
-        w2 = w.permute(0, 2, 1, 3, 4).reshape(c_out, 3 * c_in, 3, 3)
-        w2 = w2.contiguous(memory_format=torch.channels_last)
-
-        def run():
-            b = x.shape[0]
-            xp = F.pad(x.permute(0, 2, 3, 4, 1), (0, 0, 0, 0, 0, 0, 1, 1))  # [B, D+2, H, W, C]
-            stacked = torch.cat([xp[:, k : k + size] for k in range(3)], dim=-1)
-            y = F.conv2d(
-                stacked.reshape(b * size, size, size, 3 * c_in).permute(0, 3, 1, 2), w2, padding=1
-            )  # [B*D, O, H, W] in NHWC memory = [B, D, H, W, O]
-            return y.permute(0, 2, 3, 1).reshape(b, size, size, size, c_out).permute(0, 4, 1, 2, 3)
-
+        run = lambda: SLICES[layout](x, w, None)  # noqa: E731
         ref = F.conv3d(x.float(), w.float(), padding=1)
         error = ((run().float() - ref).norm() / ref.norm()).item()
-        print(f"conv {c_in}>{c_out} 2D: relative error {error:.1e} against fp32 conv3d")
+        print(f"conv {c_in}>{c_out} {layout}: relative error {error:.1e} against fp32 conv3d")
     ms = median_ms(run, device, 3, args.repeats)
     flops = 2 * args.batch * size**3 * c_in * c_out * 27
     return ms, flops / (ms * 1e-3) / 1e12
 
 
-def forward_ms(args, channels_last: bool, compiled: bool, device, bf16_weights=False) -> float:
+def forward_ms(
+    args, channels_last: bool, compiled: bool, device, bf16_weights=False, slices=None
+) -> float:
     grid, model = build(args.res, args.preset, channels_last, device)
     model.eval()
+    if slices:
+        use_slices(model, slices)
     if bf16_weights:
         model = model.to(torch.bfloat16)
     run = torch.compile(model) if compiled else model
@@ -118,13 +160,17 @@ def main() -> None:
         "conv 128>128 NDHWC": lambda: conv_ms(args, 128, 128, "NDHWC", device),
         "conv 256>128 NCDHW": lambda: conv_ms(args, 256, 128, "NCDHW", device),
         "conv 256>128 NDHWC": lambda: conv_ms(args, 256, 128, "NDHWC", device),
-        "conv 128>128 2D": lambda: conv_ms(args, 128, 128, "2D", device),
-        "conv 256>128 2D": lambda: conv_ms(args, 256, 128, "2D", device),
+        "conv 128>128 2Din": lambda: conv_ms(args, 128, 128, "2Din", device),
+        "conv 256>128 2Din": lambda: conv_ms(args, 256, 128, "2Din", device),
+        "conv 128>128 2Dout": lambda: conv_ms(args, 128, 128, "2Dout", device),
+        "conv 256>128 2Dout": lambda: conv_ms(args, 256, 128, "2Dout", device),
         "fwd eager NCDHW": lambda: forward_ms(args, False, False, device),
         "fwd eager NDHWC": lambda: forward_ms(args, True, False, device),
         "fwd eager NCDHW bf16w": lambda: forward_ms(args, False, False, device, True),
         "fwd compiled NCDHW": lambda: forward_ms(args, False, True, device),
         "fwd compiled NDHWC": lambda: forward_ms(args, True, True, device),
+        "fwd compiled 2Din": lambda: forward_ms(args, True, True, device, slices="2Din"),
+        "fwd compiled 2Dout": lambda: forward_ms(args, True, True, device, slices="2Dout"),
         "train compiled NCDHW": lambda: train_ms(args, "bf16", False, True, device),
         "train compiled NDHWC": lambda: train_ms(args, "bf16", True, True, device),
         "train eager NCDHW": lambda: train_ms(args, "bf16", False, False, device),
