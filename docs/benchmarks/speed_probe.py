@@ -4,10 +4,10 @@ Times, on one card: cuDNN's 3-D convolutions of the paper U-Net's finest level a
 NCDHW, in NDHWC (channels-last, weights too) and as conv2d over depth slices (two ways); the
 ``unet3d`` denoiser's forward (sampling: no autograd, batch --batch) eager and compiled in
 both layouts, with bf16 weights, and compiled with its 3x3x3 convolutions as depth-slice
-conv2d; the full training step (:class:`mdcore.train.loop.Trainer`) compiled in both
-layouts. Prints one
-table. Run on the GPU machine by docs/benchmarks/gpu_session.sh (sections ``probe``,
-``probe_train``); on a CPU it times the same variants.
+conv2d; the full training step (:class:`mdcore.train.loop.Trainer`) compiled in both layouts
+and with the slices. Prints one table. Run on the GPU machine by
+docs/benchmarks/gpu_session.sh (sections ``probe``, ``probe_train``); on a CPU it times the
+same variants.
 
     python docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda
 """
@@ -134,8 +134,12 @@ def forward_ms(
     return median_ms(call, device, 3, args.repeats)
 
 
-def train_ms(args, precision: str, channels_last: bool, compiled: bool, device) -> float:
+def train_ms(
+    args, precision: str, channels_last: bool, compiled: bool, device, slices=None
+) -> float:
     grid, model = build(args.res, args.preset, channels_last, device)
+    if slices:
+        use_slices(model, slices)
     config = TrainConfig(batch=args.train_batch, precision=precision, compile=compiled)
     trainer = Trainer(model, NoiseSchedule(), config, device)
     x = random_grids(args.train_batch, grid.num_verts, device)
@@ -173,6 +177,8 @@ def main() -> None:
         "fwd compiled 2Dout": lambda: forward_ms(args, True, True, device, slices="2Dout"),
         "train compiled NCDHW": lambda: train_ms(args, "bf16", False, True, device),
         "train compiled NDHWC": lambda: train_ms(args, "bf16", True, True, device),
+        "train compiled 2Din": lambda: train_ms(args, "bf16", True, True, device, "2Din"),
+        "train compiled 2Dout": lambda: train_ms(args, "bf16", True, True, device, "2Dout"),
         "train eager NCDHW": lambda: train_ms(args, "bf16", False, False, device),
         "train fp32 eager NCDHW": lambda: train_ms(args, "fp32", False, False, device),
     }
