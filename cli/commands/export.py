@@ -11,7 +11,15 @@ from mdcore.errors import MdError
 
 @click.command("export")
 @click.argument("run", required=False, type=click.Path(path_type=Path))
-@click.option("--output", "-o", required=True, type=click.Path(path_type=Path), help="model.onnx")
+@click.option(
+    "--out",
+    "--output",
+    "-o",
+    "output",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="model.onnx",
+)
 @click.option("--opset", default=18, show_default=True, type=click.IntRange(17, 23))
 @click.option("--ema/--no-ema", default=True, show_default=True, help="EMA or raw weights.")
 @click.option("--dtype", type=click.Choice(["fp32", "fp16"]), default="fp32", show_default=True)

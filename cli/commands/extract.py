@@ -15,8 +15,10 @@ from mdcore.records.record import load_record, record_to_mesh
 @click.command("extract")
 @click.argument("record", type=click.Path(path_type=Path))
 @click.option(
+    "--out",
     "--output",
     "-o",
+    "output",
     required=True,
     type=click.Path(path_type=Path),
     help="Mesh file to write (.obj, .ply or .glb).",

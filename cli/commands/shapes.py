@@ -53,6 +53,7 @@ def _check_family(family: str) -> None:
 )
 @click.option(
     "--out",
+    "-o",
     type=click.Path(file_okay=False, path_type=Path),
     required=True,
     help="Output folder (created).",

@@ -22,6 +22,26 @@ def test_version_and_help():
         assert f"  {verb}" in help_text
 
 
+def _verbs(group: click.Group, prefix: str = ""):
+    for name, command in group.commands.items():
+        if isinstance(command, click.Group):
+            yield from _verbs(command, f"{prefix}{name} ")
+        else:
+            yield f"{prefix}{name}", command
+
+
+def test_every_verb_that_writes_names_its_output_out_and_o():
+    """One spelling across verbs: a user who typed ``md fit ... --out`` types it everywhere."""
+    writers = {}
+    for name, command in _verbs(build_cli()):
+        for param in command.params:
+            flags = set(getattr(param, "opts", ())) | set(getattr(param, "secondary_opts", ()))
+            if flags & {"-o", "--out", "--output"}:
+                writers[name] = flags
+    assert {"fit", "train", "sample", "export", "extract", "render", "shapes"} <= set(writers)
+    assert {name for name, flags in writers.items() if not {"-o", "--out"} <= flags} == set()
+
+
 def test_md_error_is_one_line_without_traceback():
     cli = build_cli()
 
