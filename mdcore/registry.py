@@ -245,8 +245,10 @@ class Registry:
         """``name``, or for ``"auto"`` the component of ``kind`` to use on ``device``: among
         those whose factory's ``supports(device)`` is true (a factory without it supports
         every device), the one with the highest ``priority`` attribute (default 0), ties
-        broken by name. The registry names no component itself."""
+        broken by name. The registry names no component itself. A name that is not
+        registered fails here, before the verb starts any work."""
         if name != "auto":
+            self.get(kind, name)
             return name
         ranked = []
         for found in self.names(kind):

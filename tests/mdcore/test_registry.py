@@ -51,6 +51,10 @@ def test_unknown_name_lists_known_ones():
     assert str(err.value) == "unknown sampler 'gamma'; known: alpha, beta"
     with pytest.raises(UnknownComponentError, match="kinds are: grid, extractor"):
         registry.get("sample", "alpha")
+    # pick checks a name it is given, so a verb fails before it starts its work
+    assert registry.pick("sampler", "beta", "cpu") == "beta"
+    with pytest.raises(UnknownComponentError, match="unknown sampler 'gamma'; known: alpha"):
+        registry.pick("sampler", "gamma", "cpu")
 
 
 def test_unknown_name_of_default_registry_lists_builtins():
