@@ -366,6 +366,9 @@ def test_banded_inside_test_equals_the_full_winding_number(shape, monkeypatch):
 def test_fitting_four_times_longer_is_not_worse():
     # Before the fix (offsets in pass 1, the regulariser's decay tied to the pass length)
     # four times the steps gave a ten times worse chamfer on these chairs (docs/fitting.md).
+    # The sign term (w_sign) came later and hides most of that drift, so it is off here: with
+    # it off, the settings before the fix give 2.9x (measured at these sizes), the defaults
+    # 0.94x; with it on, 1.02x and 1.05x, and no test would see the fix undone.
     from mdcore.fit.fitter import make_fitter
     from mdcore.geometry.procedural import make_instance
 
@@ -373,7 +376,7 @@ def test_fitting_four_times_longer_is_not_worse():
     chairs = [Mesh.from_trimesh(make_instance("chair", 0, i)[0]) for i in (0, 1)]
     chamfers = {}
     for iters in (160, 640):
-        config = fit_config("default", iters=iters, eval_points=8000)
+        config = fit_config("default", iters=iters, eval_points=8000, image_size=64, w_sign=0.0)
         fit = make_fitter(grid, config, torch.device("cpu"), renderer="torch")
         results = fit.fit([make_target(m, config, torch.device("cpu")) for m in chairs])
         chamfers[iters] = sum(r.chamfer for r in results) / len(results)
