@@ -8,6 +8,7 @@ import click
 
 from md_cli.generated import write_log, write_state
 from md_cli.options import (
+    ManyValues,
     cleanup_option,
     device_option,
     ema_option,
@@ -27,7 +28,7 @@ STRIP_TILE = 160
 @click.option("--out", "-o", required=True, type=click.Path(path_type=Path), help="Output folder.")
 @click.option(
     "--seeds",
-    nargs=2,
+    cls=ManyValues,
     default=(0, 1),
     show_default=True,
     type=click.IntRange(0),
@@ -65,6 +66,9 @@ def command(run, out, seeds, frames, steps, device, precision, fmt, refine, clea
 
     if out.exists() and not out.is_dir():
         raise MdError(f"--out {out} is a file; give a folder")
+    if len(seeds) != 2:
+        given = " ".join(map(str, seeds))
+        raise MdError(f"--seeds {given}: give two seeds, the ends, e.g. --seeds 1 2")
     if seeds[0] == seeds[1]:
         raise MdError(f"--seeds {seeds[0]} {seeds[1]}: give two different seeds")
     config = SampleConfig(

@@ -73,9 +73,15 @@ def test_interpolate_ends_at_the_md_sample_shapes_of_the_seeds(cli, tiny_unet_ru
     )
 
 
-def test_the_same_seed_twice_is_one_line(cli, tmp_path):
-    result = invoke(
-        cli, "interpolate", str(tmp_path), "--seeds", "4", "4", "-o", str(tmp_path / "o"), code=1
-    )
-    assert "--seeds 4 4: give two different seeds" in result.output
-    assert "Traceback" not in result.output
+@pytest.mark.parametrize(
+    ("seeds", "error"),
+    [
+        (["4", "4"], "Error: --seeds 4 4: give two different seeds\n"),
+        (["4"], "Error: --seeds 4: give two seeds, the ends, e.g. --seeds 1 2\n"),
+        (["1", "2", "3"], "Error: --seeds 1 2 3: give two seeds, the ends, e.g. --seeds 1 2\n"),
+    ],
+)
+def test_seeds_that_are_not_two_different_ones_are_one_line(cli, tmp_path, seeds, error):
+    out = tmp_path / "o"
+    result = invoke(cli, "interpolate", str(tmp_path), "--seeds", *seeds, "-o", str(out), code=1)
+    assert result.output == error and not out.exists()
