@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from mdcore.diffusion.generation import grids_to_meshes, sample_grids, seeded_noise
 from mdcore.diffusion.schedule import NoiseSchedule
@@ -203,13 +204,18 @@ class OnnxModel:
         """Write the non-empty meshes as ``out/sample_XXXX.<fmt>``."""
         from mdcore.geometry.mesh_io import save_mesh
 
-        if Path(out).exists() and not Path(out).is_dir():
-            raise InputError(f"--out {out} is a file; give a folder")
+        check_out(out)
         return [
             save_mesh(mesh, Path(out) / f"sample_{i:04d}.{fmt}")
             for i, mesh in enumerate(meshes)
             if not mesh.is_empty
         ]
+
+
+def check_out(out: str | Path) -> None:
+    """:raises InputError: ``out`` is a file, not a folder for the meshes."""
+    if Path(out).exists() and not Path(out).is_dir():
+        raise InputError(f"--out {out} is a file; give a folder")
 
 
 def _positive(text: str) -> int:
@@ -226,29 +232,48 @@ def main(argv: Sequence[str] | None = None) -> int:
         epilog="example: python -m md_exporters.runtime model.onnx --n 4 --out samples",
     )
     parser.add_argument("model", type=Path, help="model.onnx (model.json beside it)")
-    parser.add_argument("--n", type=_positive, default=4)
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--sampler", default="ddim")
-    parser.add_argument("--steps", type=_positive, default=50)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--batch", type=_positive, default=4)
-    parser.add_argument("--threads", type=_positive, default=None, help="onnxruntime threads")
-    parser.add_argument("--no-refine", action="store_true")
+    parser.add_argument("--n", type=_positive, default=4, help="meshes to sample (default: 4)")
+    parser.add_argument("--out", "-o", type=Path, required=True, help="output folder")
+    parser.add_argument("--sampler", default="ddim", help="ddim (default), ddpm or euler-maruyama")
+    parser.add_argument("--steps", type=_positive, default=50, help="sampler steps (default: 50)")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="sample i starts from seed SEED + i (default: 0)"
+    )
+    parser.add_argument(
+        "--batch", type=_positive, default=4, help="samples per network call (default: 4)"
+    )
+    parser.add_argument(
+        "--threads",
+        type=_positive,
+        default=None,
+        help="onnxruntime threads (default: its own choice)",
+    )
+    parser.add_argument(
+        "--no-refine", action="store_true", help="keep the first pass's offsets (no second pass)"
+    )
     parser.add_argument("--raw", action="store_true", help="no small-part removal or smoothing")
-    parser.add_argument("--format", default="obj", choices=("obj", "ply", "glb"))
+    parser.add_argument(
+        "--format", default="obj", choices=("obj", "ply", "glb"), help="(default: obj)"
+    )
     args = parser.parse_args(argv)
+    passes = 1 if args.no_refine else 2
     try:
         began = time.perf_counter()
+        check_out(args.out)  # before the sampling, whose work a bad --out would waste
         model = OnnxModel.load(args.model, threads=args.threads)
-        meshes = model.sample(
-            args.n,
-            sampler=args.sampler,
-            steps=args.steps,
-            seed=args.seed,
-            batch=args.batch,
-            refine=not args.no_refine,
-            cleanup=not args.raw,
-        )
+        model.registry.get("sampler", args.sampler)  # an unknown name fails before the bar
+        total = -(-args.n // args.batch) * args.steps * passes
+        with tqdm(total=total, desc="sample", unit="step") as bar:
+            meshes = model.sample(
+                args.n,
+                sampler=args.sampler,
+                steps=args.steps,
+                seed=args.seed,
+                batch=args.batch,
+                refine=not args.no_refine,
+                cleanup=not args.raw,
+                progress=bar.update,
+            )
         written = model.write(meshes, args.out, args.format)
     except MdError as exc:
         print(f"Error: {exc}", file=sys.stderr)

@@ -138,6 +138,41 @@ def test_bad_model_file_is_one_error_line(exported, tmp_path, make, message):
         OnnxModel.load(path)
 
 
+def test_bad_out_or_sampler_is_one_line_before_any_sampling(exported, tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(OnnxModel, "predict_eps", lambda self, x, t: calls.append(t))
+    (tmp_path / "file").write_text("")
+    cases = [
+        (["--out", str(tmp_path / "file")], f"Error: --out {tmp_path / 'file'} is a file"),
+        (["--out", str(tmp_path / "o"), "--sampler", "foo"], "Error: unknown sampler 'foo'"),
+    ]
+    for args, message in cases:
+        code, err = _main_stderr([str(exported.onnx), *args, "--n", "1", "--steps", "2"])
+        assert code == 1 and err.startswith(message) and len(err.splitlines()) == 1, err
+    assert calls == [] and not (tmp_path / "o").exists()
+
+
+def test_the_progress_bar_counts_every_denoiser_step(exported, tmp_path):
+    args = [str(exported.onnx), "-o", str(tmp_path / "o"), "--n", "3", "--batch", "2"]
+    code, err = _main_stderr([*args, "--steps", "2"])
+    # two batches x 2 steps x 2 passes (the refinement is the second)
+    assert code == 0 and "8/8" in err.splitlines()[-1], err
+    code, err = _main_stderr([*args, "--steps", "3", "--no-refine"])
+    assert code == 0 and "6/6" in err.splitlines()[-1], err
+
+
+def _main_stderr(argv: list[str]) -> tuple[int, str]:
+    import contextlib
+    import io
+
+    from md_exporters.runtime import main
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        code = main(argv)
+    return code, err.getvalue().replace("\r", "\n").strip()
+
+
 def test_wrong_input_shape_names_the_shapes(exported):
     model = OnnxModel.load(exported.onnx, threads=1)
     num_verts = model.grid.num_verts
