@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from mdcore.diffusion.generation import grids_to_meshes, sample_grids, seeded_noise
 from mdcore.diffusion.schedule import NoiseSchedule
@@ -256,6 +255,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--format", default="obj", choices=("obj", "ply", "glb"), help="(default: obj)"
     )
     args = parser.parse_args(argv)
+    from tqdm import tqdm  # the command line's bar: an app calling OnnxModel needs no tqdm
+
     passes = 1 if args.no_refine else 2
     try:
         began = time.perf_counter()
