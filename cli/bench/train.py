@@ -181,6 +181,7 @@ def command(
           --precision fp32 bf16 --steps 20 --device cuda
     """
     name = registry.pick("denoiser", denoiser, device)
+    mdcore.get("denoiser", name).config_class.preset(preset)  # an unknown one fails here, once
     make_grid = mdcore.get("grid", registry.pick("grid", grid, device))
     rows: list[Row] = []
     settings = [(r, b, p) for r in res for b in batch for p in precision]

@@ -53,3 +53,15 @@ def test_peaks_come_from_the_device_name_and_precision(monkeypatch):
     assert known_peak(cuda, "fp32") == (494.0, "tf32")  # cuDNN runs fp32 convs as TF32
     monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
     assert known_peak(cuda, "fp32") == (67.0, "fp32")
+
+
+def test_an_unknown_preset_is_one_error_line_before_any_timing():
+    result = CliRunner().invoke(
+        build_cli(),
+        ["bench", "train", "--denoiser", "gnn", "--preset", "paper", "--res", "8", "16"]
+        + ["--device", "cpu"],
+    )
+    assert result.exit_code == 1
+    assert result.output.splitlines() == [
+        "Error: unknown GNNConfig preset 'paper'; known presets: small, tiny"
+    ]
