@@ -5,7 +5,8 @@
 # Usage: bash docs/benchmarks/gpu_session.sh [sections...]
 # Sections run in the order given (put first what matters most: a lease may end mid-run);
 # default: tests peak fit quality sample train compile probe probe_train paper (compile is
-# compile_train then compile_sample, which a short lease can take alone).
+# compile_train then compile_sample, which a short lease can take alone; train is train_paper
+# then train_small).
 set -uo pipefail
 source docs/benchmarks/gpu_env.sh
 sections=${*:-"tests peak fit quality sample train compile probe probe_train paper"}
@@ -37,12 +38,19 @@ probe() {
 probe_train() {
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only "train compiled"
 }
-train() {
-  echo "## train"
+train_paper() {
+  echo "## train, paper"
   md bench train --denoiser unet3d --preset paper --res 64 --batch 4 --precision fp32 bf16 \
       --steps 10 --warmup 3 --device cuda
+}
+train_small() {
+  echo "## train, small"
   md bench train --denoiser unet3d --preset small --res 32 64 --batch 16 --precision bf16 \
       --steps 10 --device cuda
+}
+train() {
+  train_paper
+  train_small
 }
 sample() {
   echo "## sample"
