@@ -324,6 +324,8 @@ def test_the_contract_module_needs_no_torch():
 # ONNX --------------------------------------------------------------------------------------
 
 
+# torch's own exporter warnings, about its internals and about x and t sharing one batch Dim
+@pytest.mark.filterwarnings("ignore:.*LeafSpec:FutureWarning", "ignore:# The axis name:UserWarning")
 @pytest.mark.parametrize("cls", DENOISERS)
 def test_onnx_export_matches_torch_at_any_batch(cls, tmp_path):
     ort = pytest.importorskip("onnxruntime")

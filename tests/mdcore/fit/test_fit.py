@@ -249,7 +249,7 @@ def test_a_shape_gets_the_same_regulariser_pull_in_any_batch():
     assert torch.allclose(batch.grad[0], alone.grad[0], rtol=1e-6, atol=0)
     assert torch.all(batch.grad[2] == 0)
     each = [float(sdf_edge_regulariser(grid, row[None])) for row in batch.detach()]
-    assert float(loss) == pytest.approx(sum(each), rel=1e-6)
+    assert loss.item() == pytest.approx(sum(each), rel=1e-6)
 
 
 def test_sdf_regulariser_and_surface_vertices_against_loops_over_edges_and_tets():
