@@ -33,6 +33,10 @@ class ManyValues(click.Option):
             option.process = process
 
 
+#: a sample's seed: sample i of a run draws from seed + i, which torch generators hold in an int64
+SEED = click.IntRange(0, 2**32 - 1)
+
+
 def _to_device(ctx: click.Context, param: click.Parameter, value: str):
     from md_cli.devices import pick_device
 

@@ -217,6 +217,13 @@ def check_out(out: str | Path) -> None:
         raise InputError(f"--out {out} is a file; give a folder")
 
 
+def _seed(text: str) -> int:
+    value = int(text)
+    if not 0 <= value <= 2**32 - 1:  # md sample's range (md_cli.options.SEED)
+        raise argparse.ArgumentTypeError(f"{value}: must be in 0..4294967295")
+    return value
+
+
 def _positive(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -236,7 +243,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--sampler", default="ddim", help="ddim (default), ddpm or euler-maruyama")
     parser.add_argument("--steps", type=_positive, default=50, help="sampler steps (default: 50)")
     parser.add_argument(
-        "--seed", type=int, default=0, help="sample i starts from seed SEED + i (default: 0)"
+        "--seed", type=_seed, default=0, help="sample i starts from seed SEED + i (default: 0)"
     )
     parser.add_argument(
         "--batch", type=_positive, default=4, help="samples per network call (default: 4)"

@@ -11,6 +11,7 @@ import numpy as np
 
 from md_cli.generated import write_log, write_state
 from md_cli.options import (
+    SEED,
     cleanup_option,
     component_option,
     device_option,
@@ -57,7 +58,7 @@ TILE = 256
     help="The camera.json of --depth (docs/generation.md).",
 )
 @click.option("--n", "count", default=4, show_default=True, type=click.IntRange(1))
-@click.option("--seed", default=0, show_default=True, type=click.IntRange(0))
+@click.option("--seed", default=0, show_default=True, type=SEED)
 @component_option("sampler")
 @click.option("--steps", default=100, show_default=True, type=click.IntRange(1))
 @click.option("--eta", type=click.FloatRange(0, 1), help="DDIM noise (0: deterministic).")

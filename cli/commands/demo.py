@@ -13,7 +13,7 @@ from pathlib import Path
 
 import click
 
-from md_cli.options import device_option
+from md_cli.options import SEED, device_option
 
 #: --from-scratch holds out this share of its shapes as the test split
 SCRATCH_TEST_FRACTION = 0.25
@@ -37,7 +37,7 @@ def _md(verb: str, *args: object, **options: object) -> None:
     type=click.IntRange(1),
     help="DDIM steps (refinement runs as many again).",
 )
-@click.option("--seed", default=0, show_default=True, type=click.IntRange(0))
+@click.option("--seed", default=0, show_default=True, type=SEED)
 @click.option(
     "--from-scratch",
     is_flag=True,

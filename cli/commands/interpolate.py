@@ -8,6 +8,7 @@ import click
 
 from md_cli.generated import write_log, write_state
 from md_cli.options import (
+    SEED,
     ManyValues,
     cleanup_option,
     device_option,
@@ -31,7 +32,7 @@ STRIP_TILE = 160
     cls=ManyValues,
     default=(0, 1),
     show_default=True,
-    type=click.IntRange(0),
+    type=SEED,
     help="The two seeds whose md sample shapes are the ends.",
 )
 @click.option("--frames", default=8, show_default=True, type=click.IntRange(2))

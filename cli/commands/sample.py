@@ -10,6 +10,7 @@ from pathlib import Path
 import click
 
 from md_cli.options import (
+    SEED,
     cleanup_option,
     component_option,
     device_option,
@@ -38,7 +39,7 @@ class Source:
 @component_option("sampler")
 @click.option("--steps", default=100, show_default=True, type=click.IntRange(1))
 @click.option("--eta", type=click.FloatRange(0, 1), help="DDIM noise (0: deterministic).")
-@click.option("--seed", default=0, show_default=True, type=click.IntRange(0))
+@click.option("--seed", default=0, show_default=True, type=SEED)
 @click.option("--batch", default=8, show_default=True, type=click.IntRange(1))
 @device_option
 @precision_option

@@ -7,6 +7,7 @@ seeded generators, the registered extractor, and per-sample bookkeeping.
 
 from __future__ import annotations
 
+import inspect
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -49,6 +50,17 @@ class SampleConfig:
         check_precision(self.precision)
         if self.batch < 1 or self.steps < 1:
             raise MdError("--batch and --steps must be at least 1")
+        check_sampler_options(self.sampler, dict(self.options))
+
+
+def check_sampler_options(name: str, options: dict[str, Any]) -> None:
+    """:raises MdError: the sampler ``name`` takes no option of that name (``eta`` is DDIM's)."""
+    parameters = inspect.signature(registry.get("sampler", name)).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+        return
+    for key in options:
+        if key not in parameters:
+            raise MdError(f"--{key} does not apply to the {name} sampler; drop it")
 
 
 @dataclass(eq=False)

@@ -152,6 +152,17 @@ def test_bad_out_or_sampler_is_one_line_before_any_sampling(exported, tmp_path, 
     assert calls == [] and not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("seed", ["-1", "4294967296"])
+def test_a_seed_out_of_range_is_a_usage_error(exported, tmp_path, seed, capsys):
+    from md_exporters.runtime import main
+
+    with pytest.raises(SystemExit) as stop:  # argparse's usage error
+        main([str(exported.onnx), "-o", str(tmp_path / "o"), "--seed", seed])
+    assert stop.value.code == 2
+    assert f"{seed}: must be in 0..4294967295" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
 def test_the_progress_bar_counts_every_denoiser_step(exported, tmp_path):
     args = [str(exported.onnx), "-o", str(tmp_path / "o"), "--n", "3", "--batch", "2"]
     code, err = _main_stderr([*args, "--steps", "2"])

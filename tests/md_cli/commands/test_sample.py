@@ -104,6 +104,25 @@ def test_bad_inputs_are_one_line(cli, tmp_path):
     assert result.exit_code == 1 and "is a file" in result.output
 
 
+@pytest.mark.parametrize(
+    ("args", "code", "message"),
+    [
+        (["--sampler", "ddpm", "--eta", "0.5"], 1, "--eta does not apply to the ddpm sampler"),
+        (["--sampler", "euler-maruyama", "--eta", "0"], 1, "--eta does not apply to the euler"),
+        (["--seed", "99999999999999999999"], 2, "is not in the range 0<=x<=4294967295"),
+    ],
+)
+def test_an_option_the_sampling_cannot_take_is_refused_before_any_file(
+    cli, tiny_unet_run, tmp_path, args, code, message
+):
+    out = tmp_path / "o"
+    result = CliRunner().invoke(
+        cli, ["sample", str(tiny_unet_run), "--out", str(out), "--n", "1", "--steps", "2", *args]
+    )
+    assert result.exit_code == code and message in result.output, result.output
+    assert "Traceback" not in result.output and not out.exists()
+
+
 def test_a_third_party_sampler_is_usable(tiny_unet_run, example_plugin, tmp_path):
     out = tmp_path / "s"
     result = run_md(
