@@ -63,7 +63,13 @@ def _fit_all(fitter, meshes, config: FitConfig, batch: int, device, bar, points:
     help="SDF initialisation [default: the preset's]",
 )
 @fit_settings_option
-@click.option("--points", default=30_000, show_default=True, help="samples per surface for NC, F")
+@click.option(
+    "--points",
+    default=30_000,
+    show_default=True,
+    type=click.IntRange(1),
+    help="samples per surface for NC, F",
+)
 @component_option("grid")
 @device_option
 @component_option("renderer")

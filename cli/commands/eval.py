@@ -25,8 +25,9 @@ from mdcore.eval.generative import (
     "--points",
     default=2048,
     show_default=True,
-    type=click.IntRange(1),
-    help="Points per shape: sampled by area on a mesh, drawn from a cloud.",
+    type=click.IntRange(1, 16384),
+    help="Points per shape: sampled by area on a mesh, drawn from a cloud (the EMD holds "
+    "points x points matrices).",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print the seven metrics as JSON.")
 @device_option

@@ -43,7 +43,7 @@ def command(
 
     \b
     Example:
-      md render chairs/chair_000.obj chairs/chair_001.obj -o chairs.png --views 6
+      md render chairs/chair_0000.obj chairs/chair_0001.obj -o chairs.png --views 6
     """
     from mdcore.geometry.mesh_io import load_mesh
     from mdcore.render.sheets import render_sheet

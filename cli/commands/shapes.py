@@ -39,7 +39,7 @@ def _check_family(family: str) -> None:
 @click.option(
     "--n",
     "count",
-    type=click.IntRange(min=1),
+    type=click.IntRange(1, 1_000_000),
     default=100,
     show_default=True,
     help="Number of meshes.",

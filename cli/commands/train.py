@@ -46,7 +46,7 @@ def _say_where_it_stopped(is_main: bool) -> Iterator[None]:
 @click.option("--batch", type=click.IntRange(1), help=f"Global batch. {_default('batch')}")
 @click.option(
     "--lr",
-    type=click.FloatRange(min=0, min_open=True),
+    type=click.FloatRange(0, 1, min_open=True),
     help=f"Adam learning rate. {_default('lr')}",
 )
 @click.option("--warmup", type=click.IntRange(0), help=f"Warm-up steps. {_default('warmup')}")

@@ -95,8 +95,19 @@ class RunConfig:
     def from_json(cls, text: str, where: Path) -> RunConfig:
         try:
             values = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise CheckpointError(f"{where}: not JSON ({exc})") from None
+        if not isinstance(values, dict):
+            raise CheckpointError(f"{where}: not a run config (a JSON object)")
+        fields = {f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING}
+        missing = sorted(fields - values.keys())
+        if missing:
+            raise CheckpointError(
+                f"{where}: not a run config, no {', '.join(missing)} (md train writes it)"
+            )
+        try:
             return cls(**values)
-        except (json.JSONDecodeError, TypeError) as exc:
+        except TypeError as exc:
             raise CheckpointError(f"{where}: not a run config ({exc})") from None
 
 
@@ -107,6 +118,11 @@ def write_config(run: str | Path, config: RunConfig) -> None:
 
 def read_config(run: str | Path) -> RunConfig:
     path = Path(run) / CONFIG
+    if not Path(run).is_dir():
+        what = "is a file" if Path(run).exists() else "does not exist"
+        raise CheckpointError(
+            f"{run} {what}: give a training run folder (md train DATA --out RUN writes one)"
+        )
     if not path.is_file():
         raise CheckpointError(
             f"{path} is missing: {run} is not a training run folder (md train DATA --out RUN "

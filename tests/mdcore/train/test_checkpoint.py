@@ -107,6 +107,21 @@ def test_a_missing_file_is_named(run, tmp_path):
         load_checkpoint(tmp_path)
 
 
+def test_a_run_path_that_is_no_run_folder_says_what_it_is(run, tmp_path):
+    (tmp_path / "model.onnx").write_bytes(b"")
+    with pytest.raises(CheckpointError, match=r"model.onnx is a file: give a training run"):
+        load_checkpoint(tmp_path / "model.onnx")
+    with pytest.raises(CheckpointError, match=r"gone does not exist: give a training run"):
+        load_checkpoint(tmp_path / "gone")
+    emptied = copy_run(run, tmp_path / "emptied")
+    (emptied / "config.json").write_text("{}")
+    with pytest.raises(CheckpointError, match=r"not a run config, no data, deform_scale, "):
+        load_checkpoint(emptied)
+    (emptied / "config.json").write_text("[1]")
+    with pytest.raises(CheckpointError, match=r"not a run config \(a JSON object\)"):
+        load_checkpoint(emptied)
+
+
 def test_files_of_different_steps_are_refused(run, tmp_path):
     mixed = copy_run(run, tmp_path / "mixed")
     tensors = load_file(str(mixed / "model.safetensors"))
