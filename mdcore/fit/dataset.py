@@ -31,7 +31,14 @@ from mdcore.records.manifest import (
     sha256_of,
     source_key,
 )
-from mdcore.records.record import GridRecord, load_record, record_to_mesh, save_record
+from mdcore.records.record import (
+    GridRecord,
+    RecordError,
+    load_record,
+    read_record_header,
+    record_to_mesh,
+    save_record,
+)
 from mdcore.render.sheets import render_sheet
 
 
@@ -164,6 +171,7 @@ def fit_dataset(
         note(f"removed {removed} temp file(s) that killed runs left in {out}")
     manifest = Manifest(out)
     index = manifest.index()
+    _check_same_grid(out, index, fitter)
     mine = (shard or Shard()).select(_name_records(sources, index, note))
     summary = FitSummary()
     run = _Run(out, fitter, manifest, summary, on_shape, on_progress)
@@ -180,6 +188,35 @@ def fit_dataset(
             summary,
         ) from None
     return summary
+
+
+def _check_same_grid(out: Path, index: ManifestIndex, fitter: Fitter) -> None:
+    """:raises MdError: ``out`` already holds records of another grid or deform scale (md
+    train refuses a folder that mixes them; better said before any fitting)."""
+    grid, scale = fitter.grid, fitter.config.deform_scale
+    for entry in index.by_source.values():
+        if entry["status"] != "ok":
+            continue
+        try:
+            header = read_record_header(out / entry["record"])
+        except RecordError:
+            continue  # refitted when its turn comes
+        key = f"{header['grid']}-{header['resolution']}"
+        if key != grid.key:
+            same = f"--res {header['resolution']}"
+            if header["grid"] != grid.name:
+                same = f"--grid {header['grid']} {same}"
+            raise MdError(
+                f"{out} holds {key} records ({entry['record']}), this fit is on {grid.key}; "
+                f"fit with {same} or give another --out"
+            )
+        if header["deform_scale"] != scale:
+            raise MdError(
+                f"{out} holds records of deform scale {header['deform_scale']}, this fit's is "
+                f"{scale}; fit with the --preset or --set deform_scale those had, or give "
+                "another --out"
+            )
+        return
 
 
 def _name_records(

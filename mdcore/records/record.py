@@ -145,6 +145,19 @@ def load_record(path: str | Path) -> GridRecord:
     return GridRecord(sdf=sdf, deform=deform, **header)
 
 
+def read_record_header(path: str | Path) -> dict[str, Any]:
+    """grid, resolution, deform_scale and metadata of a record, without reading its tensors.
+
+    :raises RecordError: the file is not a readable grid record.
+    """
+    path = Path(path)
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return _read_metadata(path, f.metadata() or {})
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise RecordError(f"{path}: not a readable grid record ({one_line(exc)})") from None
+
+
 def _read_metadata(path: Path, meta: dict[str, str]) -> dict[str, Any]:
     """grid, resolution, deform_scale and metadata of a record's header, each checked."""
     missing = {"format_version", "grid", "resolution"} - set(meta)

@@ -55,6 +55,15 @@ def test_fit_records_failures_and_resumes(cli, tmp_path):
     mesh = load_trimesh(mesh_path)
     assert len(mesh.faces) > 0 and mesh.bounds[1].max() < 0.5
 
+    before = (out / "manifest.jsonl").read_bytes()
+    (shapes / "box2.obj").write_bytes((shapes / "box1.obj").read_bytes())
+    for option, value, fix in [("--res", "12", "--res 8"), ("--set", "deform_scale=0.3", "")]:
+        other = invoke(cli, "fit", str(shapes), "--out", str(out), *FAST, option, value)
+        assert other.exit_code == 1
+        assert other.output.splitlines()[-1].startswith(f"Error: {out} holds ")
+        assert fix in other.output and "or give another --out" in other.output
+    assert (out / "manifest.jsonl").read_bytes() == before  # nothing fitted into the folder
+
 
 def test_fit_then_extract_gives_the_sphere_it_was_given(cli, tmp_path):
     """Fails if md fit stops optimising: each bound sits between a fitted and an unfitted
