@@ -113,8 +113,10 @@ def command(run, batch, threads, steps, n, sampler, repeats) -> None:
     """
     from md_exporters.export import export_onnx
     from md_exporters.runtime import OnnxModel
+    from mdcore import registry
     from mdcore.train.checkpoint import load_checkpoint
 
+    registry.get("sampler", sampler)  # an unknown name fails before the export
     if threads is not None:
         torch.set_num_threads(threads)
     model = load_checkpoint(run, CPU).model
@@ -123,7 +125,6 @@ def command(run, batch, threads, steps, n, sampler, repeats) -> None:
         path = Path(folder) / "model.onnx"
         export_onnx(run, path)
         onnx = OnnxModel.load(path, threads=threads)
-        onnx.registry.get("sampler", sampler)  # an unknown name fails before any timing
         rows = []
         for b in tqdm(batch, desc="bench onnx", file=sys.stderr, leave=False):
             rows.append(time_denoiser(model, onnx, b, repeats, threads))

@@ -90,6 +90,9 @@ def command(
     """
     began = time.perf_counter()
     if from_scratch:
+        from mdcore import registry
+
+        registry.get("grid", "bcc")(resolution=res)  # a bad --res fails before any shape
         scratch = Scratch(family, shapes, res, train_steps)
         _from_scratch(out, count, steps, seed, scratch, device)
     else:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 from click.testing import CliRunner
 
 from md_cli.main import build_cli
@@ -29,3 +30,14 @@ def test_bench_onnx_tables(tiny_unet_run):
     assert float(sample) > 0 and float(extract) > 0
     assert abs(float(total) - float(sample) - float(extract)) <= 0.00015
     assert row.endswith("2 of 2 non-empty")
+
+
+def test_an_unknown_sampler_is_refused_before_the_export(tiny_unet_run, monkeypatch):
+    import md_exporters.export
+
+    monkeypatch.setattr(md_exporters.export, "export_onnx", lambda *a: pytest.fail("exported"))
+    result = CliRunner().invoke(
+        build_cli(), ["bench", "onnx", str(tiny_unet_run), "--sampler", "x"]
+    )
+    assert result.exit_code == 1
+    assert result.output.splitlines()[-1].startswith("Error: unknown sampler 'x'")

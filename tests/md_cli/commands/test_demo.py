@@ -56,3 +56,14 @@ def test_demo_from_scratch_runs_every_stage_and_prints_the_eval_table(tmp_path):
     metrics = {row.split()[0]: float(row.split()[1]) for row in table[:7]}
     assert set(metrics) == {"mmd_cd", "mmd_emd", "cov_cd", "cov_emd", "nna_cd", "nna_emd", "jsd"}
     assert 0 <= metrics["nna_cd"] <= 100 and metrics["mmd_cd"] > 0
+
+
+def test_from_scratch_checks_res_before_making_any_shape(tmp_path):
+    result = CliRunner().invoke(
+        build_cli(), ["demo", "--from-scratch", "--res", "7", "--out", str(tmp_path / "d")]
+    )
+    assert result.exit_code == 1
+    assert result.output.splitlines() == [
+        "Error: bcc resolution must be an even integer >= 4, got 7; try 32 or 64"
+    ]
+    assert not (tmp_path / "d").exists()
