@@ -21,8 +21,9 @@ lint: $(VENV)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
+# one pytest worker per core (tests/conftest.py gives each one OpenMP thread)
 test: lint
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n auto
 
 # Mutation testing of the numeric core (tools/mutation.py, docs/testing.md): by hand, never
 # part of test or CI, about 25 minutes on one core. mutmut goes into the venv on first use.

@@ -13,6 +13,11 @@ import pytest
 # Grids cached on disk by the suite go to a throw-away folder, not the user's cache.
 os.environ.setdefault("MD_CACHE_DIR", tempfile.mkdtemp(prefix="md-test-cache-"))
 
+if "PYTEST_XDIST_WORKER" in os.environ:
+    # one worker per core (make test): a second OpenMP thread in each would only contend, and
+    # waiting threads make the many tiny ops of the training tests many times slower
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE_PLUGIN = REPO / "docs" / "examples" / "md-plugin-example"
 
