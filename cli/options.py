@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import click
+
+from mdcore.errors import MdError
 
 
 class ManyValues(click.Option):
@@ -35,6 +39,27 @@ class ManyValues(click.Option):
 
 #: a sample's seed: sample i of a run draws from seed + i, which torch generators hold in an int64
 SEED = click.IntRange(0, 2**32 - 1)
+
+
+#: ``--overwrite`` of the verbs that write a folder of results with a log (md sample, ...)
+overwrite_option = click.option(
+    "--overwrite",
+    is_flag=True,
+    help="Write into an --out that holds earlier results (same names are replaced).",
+)
+
+
+def check_out_folder(out: Path, log: str, overwrite: bool) -> None:
+    """:raises MdError: ``out`` is a file, or holds earlier results (their ``log``) and
+    ``overwrite`` is off: a rerun with other settings would replace some of their files and
+    leave the rest beside the new log."""
+    if out.exists() and not out.is_dir():
+        raise MdError(f"--out {out} is a file; give a folder")
+    if not overwrite and (out / log).exists():
+        raise MdError(
+            f"--out {out} already holds results ({log}); give another --out, or --overwrite "
+            "to write over them"
+        )
 
 
 def _to_device(ctx: click.Context, param: click.Parameter, value: str):

@@ -259,6 +259,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--raw", action="store_true", help="no small-part removal or smoothing")
     parser.add_argument(
+        "--overwrite", action="store_true", help="write into an --out that holds sample_* meshes"
+    )
+    parser.add_argument(
         "--format", default="obj", choices=("obj", "ply", "glb"), help="(default: obj)"
     )
     args = parser.parse_args(argv)
@@ -268,6 +271,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         began = time.perf_counter()
         check_out(args.out)  # before the sampling, whose work a bad --out would waste
+        if not args.overwrite and any(args.out.glob("sample_*")):
+            raise InputError(
+                f"--out {args.out} already holds sample_* meshes; give another --out, or "
+                "--overwrite to write over them"
+            )
         model = OnnxModel.load(args.model, threads=args.threads)
         model.registry.get("sampler", args.sampler)  # an unknown name fails before the bar
         total = -(-args.n // args.batch) * args.steps * passes

@@ -12,11 +12,13 @@ import numpy as np
 from md_cli.generated import write_log, write_state
 from md_cli.options import (
     SEED,
+    check_out_folder,
     cleanup_option,
     component_option,
     device_option,
     ema_option,
     mesh_format_option,
+    overwrite_option,
     precision_option,
     refine_option,
 )
@@ -91,6 +93,7 @@ TILE = 256
 @refine_option("the unknown offsets")
 @cleanup_option
 @ema_option
+@overwrite_option
 def command(
     run,
     out,
@@ -115,6 +118,7 @@ def command(
     refine,
     cleanup,
     ema,
+    overwrite,
 ) -> None:
     """Complete N shapes from one view with a trained RUN (a folder md train wrote).
 
@@ -148,6 +152,7 @@ def command(
     from mdcore.geometry.cleanup import CleanupConfig
     from mdcore.train.checkpoint import load_checkpoint
 
+    check_out_folder(out, "complete.jsonl", overwrite)
     _check_inputs(out, mesh_file, view_index, size, depth, camera, free_last, steps)
     sampler = registry.pick("sampler", sampler, device)
     config = SampleConfig(
@@ -241,8 +246,6 @@ def command(
 
 def _check_inputs(out, mesh_file, view_index, size, depth, camera, free_last, steps) -> None:
     """Every mistake in the arguments, before the checkpoint loads."""
-    if out.exists() and not out.is_dir():
-        raise MdError(f"--out {out} is a file; give a folder")
     if (mesh_file is None) == (depth is None):
         raise MdError("give the view as --mesh FILE (--view K) or as --depth IMAGE --camera JSON")
     if depth is not None and camera is None:

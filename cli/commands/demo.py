@@ -21,8 +21,12 @@ SCRATCH_TEST_FRACTION = 0.25
 
 def _md(verb: str, *args: object, **options: object) -> None:
     """``md VERB ARGS... --OPTION VALUE...`` as the command line runs it (output, progress
-    bars and errors alike); an option ``train_steps=5`` is passed as ``--train-steps 5``."""
-    flags = [w for k, v in options.items() for w in (f"--{k.replace('_', '-')}", str(v))]
+    bars and errors alike); an option ``train_steps=5`` is passed as ``--train-steps 5``,
+    ``overwrite=True`` as the flag ``--overwrite``."""
+    flags = []
+    for key, value in options.items():
+        flag = f"--{key.replace('_', '-')}"
+        flags += [flag] if value is True else [flag, str(value)]
     root = click.get_current_context().find_root().command
     root.main([verb, *map(str, args), *flags], prog_name="md", standalone_mode=False)
 
@@ -96,7 +100,16 @@ def command(
         scratch = Scratch(family, shapes, res, train_steps)
         _from_scratch(out, count, steps, seed, scratch, device)
     else:
-        _md("sample", n=count, steps=steps, seed=seed, batch=count, device=device, out=out)
+        _md(
+            "sample",
+            n=count,
+            steps=steps,
+            seed=seed,
+            batch=count,
+            device=device,
+            out=out,
+            overwrite=True,  # make demo twice gives the same files
+        )
         click.echo(
             f"demo: {count} chairs from the bundled model in {out}, preview {out}/preview.png"
         )
@@ -160,6 +173,7 @@ def _from_scratch(out: Path, count: int, steps: int, seed: int, s: Scratch, devi
         batch=count,
         device=device,
         out=out / "samples",
+        overwrite=True,
     )
     click.echo(f"== 5/5 eval: samples against the held-out {s.family}s")
     _md("eval", out / "samples", out / "test", points=512, emd="exact", device=device)

@@ -10,10 +10,12 @@ from md_cli.generated import write_log, write_state
 from md_cli.options import (
     SEED,
     ManyValues,
+    check_out_folder,
     cleanup_option,
     device_option,
     ema_option,
     mesh_format_option,
+    overwrite_option,
     precision_option,
     refine_option,
 )
@@ -43,7 +45,10 @@ STRIP_TILE = 160
 @refine_option()
 @cleanup_option
 @ema_option
-def command(run, out, seeds, frames, steps, device, precision, fmt, refine, cleanup, ema) -> None:
+@overwrite_option
+def command(
+    run, out, seeds, frames, steps, device, precision, fmt, refine, cleanup, ema, overwrite
+) -> None:
     """Interpolate between the shapes of two seeds with a trained RUN (a folder md train
     wrote): DDIM with eta 0 from the spherical interpolation (slerp) of the two seeds'
     starting noises, refined as md sample refines.
@@ -65,8 +70,7 @@ def command(run, out, seeds, frames, steps, device, precision, fmt, refine, clea
     from mdcore.geometry.cleanup import CleanupConfig
     from mdcore.train.checkpoint import load_checkpoint
 
-    if out.exists() and not out.is_dir():
-        raise MdError(f"--out {out} is a file; give a folder")
+    check_out_folder(out, "interpolate.jsonl", overwrite)
     if len(seeds) != 2:
         given = " ".join(map(str, seeds))
         raise MdError(f"--seeds {given}: give two seeds, the ends, e.g. --seeds 1 2")

@@ -11,11 +11,13 @@ import click
 
 from md_cli.options import (
     SEED,
+    check_out_folder,
     cleanup_option,
     component_option,
     device_option,
     ema_option,
     mesh_format_option,
+    overwrite_option,
     precision_option,
     refine_option,
 )
@@ -48,6 +50,7 @@ class Source:
 @cleanup_option
 @ema_option
 @click.option("--preview/--no-preview", default=True, show_default=True)
+@overwrite_option
 def command(
     run,
     out,
@@ -64,6 +67,7 @@ def command(
     cleanup,
     ema,
     preview,
+    overwrite,
 ) -> None:
     """Sample N shapes from a trained RUN (a folder md train wrote, or a model.onnx that md
     export wrote); without RUN, from the bundled chair model (docs/model-card.md).
@@ -90,8 +94,7 @@ def command(
     from mdcore.diffusion.sampling import SampleConfig
     from mdcore.geometry.cleanup import CleanupConfig
 
-    if out.exists() and not out.is_dir():
-        raise MdError(f"--out {out} is a file; give a folder")
+    check_out_folder(out, "samples.jsonl", overwrite)
     if run is None:
         from md_models import bundled_run
 

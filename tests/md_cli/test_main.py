@@ -42,6 +42,32 @@ def test_every_verb_that_writes_names_its_output_out_and_o():
     assert {name for name, flags in writers.items() if not {"-o", "--out"} <= flags} == set()
 
 
+@pytest.mark.parametrize(
+    ("verb", "log"),
+    [
+        (["sample", "a-run"], "samples.jsonl"),
+        (["interpolate", "a-run"], "interpolate.jsonl"),
+        (["complete", "a-run", "--mesh", "a.obj"], "complete.jsonl"),
+    ],
+)
+def test_a_folder_of_earlier_results_is_refused_first_and_left_alone(tmp_path, verb, log):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / log).write_text("earlier\n")
+    (out / "sample_0001.obj").write_text("earlier")
+    result = CliRunner().invoke(build_cli(), [*verb, "--out", str(out)])
+    assert result.exit_code == 1
+    assert result.output == (
+        f"Error: --out {out} already holds results ({log}); give another --out, or "
+        "--overwrite to write over them\n"
+    )
+    assert sorted(p.name for p in out.iterdir()) == sorted([log, "sample_0001.obj"])
+    assert (out / log).read_text() == "earlier\n"
+    # with --overwrite the check lets it through, to the next problem: the run is missing
+    result = CliRunner().invoke(build_cli(), [*verb, "--out", str(out), "--overwrite"])
+    assert result.exit_code == 1 and "a-run" in result.output
+
+
 def test_md_error_is_one_line_without_traceback():
     cli = build_cli()
 

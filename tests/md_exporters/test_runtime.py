@@ -169,6 +169,11 @@ def test_the_progress_bar_counts_every_denoiser_step(exported, tmp_path):
     # two batches x 2 steps x 2 passes (the refinement is the second)
     assert code == 0 and "8/8" in err.splitlines()[-1], err
     code, err = _main_stderr([*args, "--steps", "3", "--no-refine"])
+    assert code == 1 and err == (
+        f"Error: --out {tmp_path / 'o'} already holds sample_* meshes; give another --out, or "
+        "--overwrite to write over them"
+    )
+    code, err = _main_stderr([*args, "--steps", "3", "--no-refine", "--overwrite"])
     assert code == 0 and "6/6" in err.splitlines()[-1], err
 
 
