@@ -55,6 +55,7 @@ def test_neighbouring_frames_differ_less_than_the_ends(tiny_unet_run):
 
 
 def test_the_sampler_is_ddim_without_noise_whatever_the_config_says(tiny_unet_run):
-    named = run_frames(tiny_unet_run, 2, sampler="ddpm", options=(("eta", 1.0),))
     default = run_frames(tiny_unet_run, 2)
-    assert all(torch.equal(a.x, b.x) for a, b in zip(named, default, strict=True))
+    for config in [{"sampler": "ddpm"}, {"sampler": "ddim", "options": (("eta", 1.0),)}]:
+        named = run_frames(tiny_unet_run, 2, **config)
+        assert all(torch.equal(a.x, b.x) for a, b in zip(named, default, strict=True)), config
