@@ -87,7 +87,10 @@ def fit_config(preset: str = "default", *, iters: int | None = None, **overrides
 
 
 #: settings that must be above zero; every other number must not be below it
-_POSITIVE = ("views", "view_bank", "image_size", "camera_fov_deg", "chamfer_points", "eval_points")
+_POSITIVE = (
+    *("views", "view_bank", "image_size", "camera_fov_deg", "chamfer_points", "eval_points"),
+    "deform_scale",  # a record of scale 0 is refused at the write, after the fit
+)
 
 
 def _check_ranges(config: FitConfig) -> None:

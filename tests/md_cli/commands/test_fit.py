@@ -220,6 +220,7 @@ def test_out_that_is_a_file_is_refused_before_any_work(cli, tmp_path):
         (["--set", "offsets_in_pass1=yes"], "Error: --set offsets_in_pass1=yes: expected true"),
         (["--set", "lr_sdf=-1"], "Error: fit setting lr_sdf=-1.0: must be 0 or more"),
         (["--set", "views=0"], "Error: fit setting views=0: must be above 0"),
+        (["--set", "deform_scale=0"], "Error: fit setting deform_scale=0.0: must be above 0"),
         (["--set", "w_depth=nan"], "Error: fit setting w_depth=nan: must be a finite number"),
         (["--set", "sdf_reg=0.1,-1"], "Error: fit setting sdf_reg=-1.0: must be 0 or more"),
     ],
