@@ -21,9 +21,10 @@ lint: $(VENV)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-# one pytest worker per core (tests/conftest.py gives each one OpenMP thread)
+# one pytest worker per core (tests/conftest.py gives each one OpenMP thread), at most 4: a
+# container's CPU quota does not show in the core count auto reads, and each worker holds torch
 test: lint
-	$(BIN)/python -m pytest -n auto
+	$(BIN)/python -m pytest -n auto --maxprocesses 4
 
 # Mutation testing of the numeric core (tools/mutation.py, docs/testing.md): by hand, never
 # part of test or CI, about 25 minutes on one core. mutmut goes into the venv on first use.
