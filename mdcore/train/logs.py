@@ -80,7 +80,8 @@ class MetricsLog:
         self.path = self.run / METRICS
         kept = [row for row in read_metrics(run) if row.step <= step]
         atomic_write_text(self.path, _csv_text(kept, header=True))
-        self.writer = _tensorboard_writer(self.run / TENSORBOARD) if tensorboard else None
+        writer = summary_writer_class() if tensorboard else None
+        self.writer = writer(str(self.run / TENSORBOARD)) if writer else None
 
     def append(self, row: LogRow) -> None:
         with open(self.path, "a", newline="") as f:
@@ -100,14 +101,15 @@ class MetricsLog:
             self.writer.close()
 
 
-def _tensorboard_writer(folder: Path):
+def summary_writer_class() -> type:
+    """torch's TensorBoard ``SummaryWriter``; :raises MdError: tensorboard is not installed."""
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError:
         raise MdError(
             "--tensorboard needs the tensorboard package: pip install meshdiffusion[tensorboard]"
         ) from None
-    return SummaryWriter(str(folder))
+    return SummaryWriter
 
 
 def plot_loss(run: str | Path) -> None:

@@ -45,7 +45,7 @@ from mdcore.train.checkpoint import (
 from mdcore.train.data import BatchOrder, GridDataset
 from mdcore.train.distributed import DistInfo
 from mdcore.train.ema import DEFAULT_DECAY, EMA
-from mdcore.train.logs import LogRow, MetricsLog
+from mdcore.train.logs import LogRow, MetricsLog, summary_writer_class
 
 #: streams of :func:`derived_seed`, so that no two uses of one seed draw the same numbers
 _INIT, _DRAWS, _DROPOUT = 0, 1, 2
@@ -527,6 +527,8 @@ def open_run(
 
     Under torchrun, call it inside :func:`mdcore.train.distributed.process_group`.
     """
+    if tensorboard:
+        summary_writer_class()  # a missing package fails before the run folder is made
     info = distributed.from_env()
     device = distributed.process_device(info, torch.device(device))
     config = plan_run(

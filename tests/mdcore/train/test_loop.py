@@ -284,6 +284,33 @@ def test_tensorboard_without_the_package_says_how_to_install_it(data, tmp_path, 
     monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # import fails
     with pytest.raises(MdError, match=r"pip install meshdiffusion\[tensorboard\]"):
         open_run(data, tmp_path / "run", denoiser="gnn", preset="tiny", tensorboard=True)
+    assert not (tmp_path / "run").exists()  # refused before anything is written
+
+
+def test_tensorboard_gets_each_logged_row(data, tmp_path, monkeypatch):
+    scalars, opened = [], []
+
+    class Writer:  # stands in for torch's SummaryWriter (tensorboard is an optional extra)
+        def __init__(self, folder):
+            opened.append(folder)
+
+        def add_scalar(self, tag, value, step):
+            scalars.append((tag, step))
+
+        def flush(self):
+            pass
+
+        def close(self):
+            pass
+
+    fake = type(sys)("torch.utils.tensorboard")
+    fake.SummaryWriter = Writer
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", fake)
+    options = {"steps": 2, "batch": 2, "log_every": 1, "checkpoint_every": 2, "warmup": 1}
+    train(data, tmp_path / "run", denoiser="gnn", preset="tiny", options=options, tensorboard=True)
+    assert opened == [str(tmp_path / "run" / "tensorboard")]
+    tags = ("train/loss", "train/lr", "train/samples_per_s")
+    assert scalars == [(tag, step) for step in (1, 2) for tag in tags]
 
 
 # data parallel -----------------------------------------------------------------------------
