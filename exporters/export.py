@@ -13,7 +13,7 @@ import copy
 import json
 import logging
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,16 +57,29 @@ class Parity:
     max_rel_error: float
 
 
+#: what :func:`export_onnx` reports to ``on_stage``, in order
+EXPORT_STAGES = ("tracing", "parity check")
+
+
 def export_onnx(
-    run: str | Path, out: str | Path, *, opset: int = 18, ema: bool = True, dtype: str = "fp32"
+    run: str | Path,
+    out: str | Path,
+    *,
+    opset: int = 18,
+    ema: bool = True,
+    dtype: str = "fp32",
+    on_stage: Callable[[str], None] | None = None,
 ) -> tuple[Path, list[Parity]]:
     """Write ``out`` (model.onnx) and ``out``'s ``model.json``; fail if parity misses.
 
     Nothing is written unless the export passes: the graph goes to a temp file, which is
     checked with onnxruntime before it replaces ``out``.
 
+    :param on_stage: called with each stage's name as it starts (:data:`EXPORT_STAGES`), for
+        a progress bar: the export takes seconds to tens of seconds.
     :returns: the model.json path and the parity figures.
     """
+    stage = on_stage or (lambda name: None)
     from mdcore.train.checkpoint import load_checkpoint
 
     if dtype not in TOLERANCE:
@@ -84,7 +97,9 @@ def export_onnx(
     parity: list[Parity] = []
 
     def export_and_check(tmp: Path) -> None:
+        stage(EXPORT_STAGES[0])
         _export(model, num_verts, tmp, opset)
+        stage(EXPORT_STAGES[1])
         parity.extend(check_parity(reference, tmp, num_verts, dtype))
         _require_parity(parity, dtype)
 

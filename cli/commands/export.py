@@ -39,7 +39,9 @@ def command(run: Path | None, output: Path, opset: int, ema: bool, dtype: str) -
       md export runs/chairs -o chairs.onnx
       python -m md_exporters.runtime chairs.onnx --n 4 --out samples
     """
-    from md_exporters.export import export_onnx
+    from tqdm import tqdm
+
+    from md_exporters.export import EXPORT_STAGES, export_onnx
 
     if run is None:
         from md_models import bundled_run
@@ -50,6 +52,16 @@ def command(run: Path | None, output: Path, opset: int, ema: bool, dtype: str) -
             )
         run = bundled_run()
 
-    meta, parity = export_onnx(run, output, opset=opset, ema=ema, dtype=dtype)
+    # on a terminal only (disable=None): a log of the export holds its one line of result
+    with tqdm(total=len(EXPORT_STAGES), desc="export", unit="stage", disable=None) as bar:
+
+        def on_stage(name: str) -> None:
+            bar.update(EXPORT_STAGES.index(name) - bar.n)
+            bar.set_postfix_str(name)
+
+        meta, parity = export_onnx(
+            run, output, opset=opset, ema=ema, dtype=dtype, on_stage=on_stage
+        )
+        bar.update(bar.total - bar.n)
     figures = ", ".join(f"batch {p.batch} {p.max_rel_error:.1e}" for p in parity)
     click.echo(f"wrote {output} and {meta.name}; onnxruntime vs torch max rel error: {figures}")

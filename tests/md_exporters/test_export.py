@@ -85,8 +85,10 @@ def test_failed_parity_writes_nothing(tiny_run, tmp_path, monkeypatch):
     out = tmp_path / "model.onnx"
     out.write_bytes(b"an earlier export")
     monkeypatch.setattr(export_module, "check_parity", lambda *a, **k: [Parity(1, 0.5)])
+    stages = []
     with pytest.raises(ExportError, match=r"disagrees with torch \(batch 1: 5.00e-01"):
-        export_onnx(tiny_run, out)
+        export_onnx(tiny_run, out, on_stage=stages.append)
+    assert stages == ["tracing", "parity check"]  # what md export's bar shows
     assert out.read_bytes() == b"an earlier export"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.onnx"]
 
