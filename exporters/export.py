@@ -79,8 +79,9 @@ def export_onnx(
         a progress bar: the export takes seconds to tens of seconds.
     :returns: the model.json path and the parity figures.
     """
-    stage = on_stage or (lambda name: None)
     from mdcore.train.checkpoint import load_checkpoint
+
+    stage = on_stage or (lambda name: None)
 
     if dtype not in TOLERANCE:
         raise ExportError(f"--dtype {dtype!r}: use fp32 or fp16")

@@ -80,8 +80,7 @@ class MetricsLog:
         self.path = self.run / METRICS
         kept = [row for row in read_metrics(run) if row.step <= step]
         atomic_write_text(self.path, _csv_text(kept, header=True))
-        writer = summary_writer_class() if tensorboard else None
-        self.writer = writer(str(self.run / TENSORBOARD)) if writer else None
+        self.writer = summary_writer_class()(str(self.run / TENSORBOARD)) if tensorboard else None
 
     def append(self, row: LogRow) -> None:
         with open(self.path, "a", newline="") as f:
