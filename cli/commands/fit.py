@@ -19,6 +19,7 @@ from mdcore.fit.dataset import (
     FitStopped,
     FitSummary,
     Shard,
+    check_same_grid,
     find_sources,
     fit_dataset,
 )
@@ -90,6 +91,7 @@ def command(
     tet_grid = registry.get("grid", grid_name)(resolution=int(res) if res.isdigit() else res)
     ensure_folder(out)  # a file or an unwritable folder fails now, not after the first fit
     fitter = make_fitter(tet_grid, config, run_device, renderer=renderer, extractor=extractor)
+    check_same_grid(out, fitter)  # before the progress bar starts
     try:
         summary = _fit(sources, out, fitter, batch, take)
     except FitInterrupted as stop:

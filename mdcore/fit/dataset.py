@@ -171,7 +171,7 @@ def fit_dataset(
         note(f"removed {removed} temp file(s) that killed runs left in {out}")
     manifest = Manifest(out)
     index = manifest.index()
-    _check_same_grid(out, index, fitter)
+    check_same_grid(out, fitter, index)
     mine = (shard or Shard()).select(_name_records(sources, index, note))
     summary = FitSummary()
     run = _Run(out, fitter, manifest, summary, on_shape, on_progress)
@@ -190,10 +190,13 @@ def fit_dataset(
     return summary
 
 
-def _check_same_grid(out: Path, index: ManifestIndex, fitter: Fitter) -> None:
+def check_same_grid(out: Path, fitter: Fitter, index: ManifestIndex | None = None) -> None:
     """:raises MdError: ``out`` already holds records of another grid or deform scale (md
-    train refuses a folder that mixes them; better said before any fitting)."""
+    train refuses a folder that mixes them; better said before any fitting).
+    :param index: ``out``'s manifest index, read when not given."""
     grid, scale = fitter.grid, fitter.config.deform_scale
+    if index is None:
+        index = Manifest(out).index()
     for entry in index.by_source.values():
         if entry["status"] != "ok":
             continue
