@@ -123,6 +123,8 @@ def command(data, out, denoiser, preset, resume, device, tensorboard, **options)
                 f"{session.train_config.batch} over {info.world} process(es), {steps} steps "
                 f"on {session.device} -> {out}"
             )
+            if session.train_config.compile and config.step < steps:
+                click.echo("torch.compile builds the network in the first steps: minutes, not ms")
         if config.step >= steps:
             if info.is_main:
                 click.echo(f"{out} is already at step {config.step}; pass a larger --steps")

@@ -110,3 +110,20 @@ def test_bad_input_is_one_error_line(cli, data, tmp_path):
     assert (
         line == f"Error: {tmp_path / 'junk'} exists and is not a training run; pass another --out"
     )
+
+
+def test_compile_is_announced_and_the_network_goes_through_it(cli, data, tmp_path, monkeypatch):
+    """torch.compile takes minutes on the first steps of a big U-Net: md train says so first.
+    A stand-in for torch.compile (a real one needs a C++ toolchain) records what it wrapped."""
+    import torch
+
+    wrapped = []
+    monkeypatch.setattr(torch, "compile", lambda module: wrapped.append(module) or module)
+    run = tmp_path / "run"
+    result = invoke(cli, data, "--out", run, *TINY, "--steps", "2", "--compile")
+    assert result.exit_code == 0, result.output
+    lines = result.output.splitlines()
+    assert lines[1] == "torch.compile builds the network in the first steps: minutes, not ms"
+    assert len(wrapped) == 1 and isinstance(wrapped[0], torch.nn.Module)
+    plain = invoke(cli, data, "--out", tmp_path / "plain", *TINY, "--steps", "2")
+    assert "torch.compile" not in plain.output
