@@ -24,6 +24,28 @@ def _jsonable(value: Any) -> Any:
     raise TypeError(f"{type(value).__name__} is not JSON-serialisable")
 
 
+def _other_entries(params: Path) -> list[dict]:
+    """The lines of an existing params.jsonl, so a second family written into the same
+    folder adds to it (the caller drops those of the files it rewrites).
+
+    :raises MdError: the file is not JSON lines."""
+    if not params.is_file():
+        return []
+    entries = []
+    for number, line in enumerate(params.read_text(errors="replace").splitlines(), 1):
+        try:
+            entry = json.loads(line)
+        except ValueError:
+            entry = None
+        if not isinstance(entry, dict) or not isinstance(entry.get("file"), str):
+            raise MdError(
+                f"{params} line {number} is not a params.jsonl entry; move the file away or "
+                "give another --out"
+            )
+        entries.append(entry)
+    return entries
+
+
 def _check_family(family: str) -> None:
     known = registry.names("shape")
     if family not in known:
@@ -88,8 +110,9 @@ def command(
 
     Files are <out>/<family>_<index:04d>.<format>, Y-up, normalised into [-0.45, 0.45]^3.
     Each line of <out>/params.jsonl holds file, family, index, seed, split ("train" or
-    "test") and the instance's parameters. The same seed gives the same bytes, and
-    --n 10 and --n 100 share their first 10 meshes and splits.
+    "test") and the instance's parameters; the lines of other files already in it are kept,
+    so families can share a folder. The same seed gives the same bytes, and --n 10 and
+    --n 100 share their first 10 meshes and splits.
 
     \b
     Example:
@@ -103,7 +126,8 @@ def command(
 
     _check_family(family)
     ensure_folder(out)
-    lines = []
+    earlier = _other_entries(out / "params.jsonl")
+    lines, files = [], []
     tests = 0
     for index in tqdm(range(count), desc=f"md shapes {family}", unit="shape", file=sys.stderr):
         split = split_for(seed, index, test_fraction)
@@ -112,6 +136,7 @@ def command(
         mesh, params = make_instance(family, seed, index)
         name = f"{family}_{index:04d}.{fmt}"
         save_mesh(mesh, out / name)
+        files.append(name)
         tests += split == "test"
         record = {
             "file": name,
@@ -129,7 +154,9 @@ def command(
             ) from None
     if not lines:
         raise MdError(f"none of the {count} instances is in split {only!r}; raise --n")
-    atomic_write_text(out / "params.jsonl", "\n".join(lines) + "\n")
+    written = set(files)
+    kept = [json.dumps(entry) for entry in earlier if entry["file"] not in written]
+    atomic_write_text(out / "params.jsonl", "\n".join(kept + lines) + "\n")
     click.echo(
         f"wrote {len(lines)} {family} meshes ({len(lines) - tests} train, {tests} test) and "
         f"params.jsonl to {out}"

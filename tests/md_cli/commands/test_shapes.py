@@ -161,3 +161,28 @@ def test_out_that_is_a_file_is_one_line(md, tmp_path: Path) -> None:
     (tmp_path / "f").write_text("")
     result = md("shapes", "--family", "mug", "--n", "1", "--out", str(tmp_path / "f"))
     assert result.exit_code == 2 and "is a file" in result.output
+
+
+def test_families_share_a_folder_and_a_rerun_replaces_its_own_lines(md, tmp_path: Path) -> None:
+    out, alone = tmp_path / "mixed", tmp_path / "mugs"
+    assert md("shapes", "--family", "chair", "--n", "3", "--out", str(out)).exit_code == 0
+    chairs = _records(out)
+    for _ in range(2):  # the second run rewrites the mug lines, not adds to them
+        assert md("shapes", "--family", "mug", "--n", "2", "--out", str(out)).exit_code == 0
+    assert md("shapes", "--family", "mug", "--n", "2", "--out", str(alone)).exit_code == 0
+    assert _records(out) == chairs + _records(alone)
+    assert sorted(p.name for p in out.glob("*.obj")) == sorted(r["file"] for r in _records(out))
+
+
+def test_a_params_file_that_is_not_json_lines_is_left_alone(md, tmp_path: Path) -> None:
+    out = tmp_path / "odd"
+    out.mkdir()
+    (out / "params.jsonl").write_text('{"file": "a.obj"}\nnot json\n')
+    result = md("shapes", "--family", "mug", "--n", "2", "--out", str(out))
+    assert result.exit_code == 1
+    assert result.output.strip().splitlines()[-1] == (
+        f"Error: {out / 'params.jsonl'} line 2 is not a params.jsonl entry; move the file away "
+        "or give another --out"
+    )
+    assert (out / "params.jsonl").read_text() == '{"file": "a.obj"}\nnot json\n'
+    assert not list(out.glob("*.obj"))
