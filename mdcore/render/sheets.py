@@ -19,10 +19,17 @@ from mdcore.render.shade import shade
 
 #: light directions in camera space (x right, y up, +z towards the viewer), length = intensity
 PREVIEW_LIGHTS = ((-0.35, 0.55, 0.65), (0.45, 0.05, 0.3), (0.0, -0.3, -0.2))
+#: pixels rendered in one call of the renderer (about 1 GB of buffers on the CPU): more views
+#: than that are rendered a few at a time
+RENDER_CHUNK_PIXELS = 2**23
+#: the most pixels of a contact sheet (one row of 8 views of 4096 px fits): its float tiles take
+#: 1.8 GB
+MAX_SHEET_PIXELS = 150_000_000
+SHEET_PAD = 4
 
 
 def contact_sheet(
-    tiles: np.ndarray | torch.Tensor, *, pad: int = 4, background: float = 1.0
+    tiles: np.ndarray | torch.Tensor, *, pad: int = SHEET_PAD, background: float = 1.0
 ) -> np.ndarray:
     """Tile [R, C, H, W, 3] images into one [R*H + (R+1)*pad, C*W + (C+1)*pad, 3] float image."""
     if torch.is_tensor(tiles):
@@ -77,19 +84,42 @@ def shaded_render(
     *,
     renderer: str = "auto",
     device: torch.device | str | None = None,
+    chunk_pixels: int = RENDER_CHUNK_PIXELS,
 ) -> torch.Tensor:
     """[K, H, W, 3] views of ``mesh`` from ``cameras`` [K], shaded under the preview lights
-    (white where nothing is seen, all white for an empty mesh)."""
+    (white where nothing is seen, all white for an empty mesh).
+
+    :param chunk_pixels: the views are rendered a few at a time, at most this many pixels a
+        call (at least one view)."""
     height, width = image_size(size)
     if mesh.is_empty:
         return torch.ones(len(cameras), height, width, 3)
     device = torch.device(device) if device is not None else mesh.verts.device
-    cameras = cameras.to(device)
-    out = make_renderer(renderer, device).render(mesh.to(device), cameras, size, layers=1)
+    cameras, mesh = cameras.to(device), mesh.to(device)
+    backend = make_renderer(renderer, device)
     camera_lights = torch.tensor(PREVIEW_LIGHTS, device=device)
-    lights = camera_lights @ cameras.rotation  # camera -> world, [K, M, 3]
-    rgb = shade(out.normal[0, :, 0], out.mask[0, :, 0], lights=lights, forward=cameras.forward)
-    return rgb.cpu()
+    step = max(1, chunk_pixels // (height * width))
+    parts = []
+    for start in range(0, len(cameras), step):
+        chunk = cameras[start : start + step]
+        out = backend.render(mesh, chunk, size, layers=1)
+        lights = camera_lights @ chunk.rotation  # camera -> world, [k, M, 3]
+        normal, mask = out.normal[0, :, 0], out.mask[0, :, 0]
+        parts.append(shade(normal, mask, lights=lights, forward=chunk.forward).cpu())
+    return torch.cat(parts)
+
+
+def check_sheet_size(meshes: int, views: int, size: int) -> None:
+    """:raises MdError: a sheet of ``meshes`` rows of ``views`` views of ``size`` px would be
+    over :data:`MAX_SHEET_PIXELS` (it would take gigabytes before the PNG is written)."""
+    height = meshes * size + (meshes + 1) * SHEET_PAD
+    width = views * size + (views + 1) * SHEET_PAD
+    if height * width > MAX_SHEET_PIXELS:
+        raise MdError(
+            f"a sheet of {meshes} mesh(es) x {views} views of {size} px would be {width:,} x "
+            f"{height:,} px, over the {MAX_SHEET_PIXELS:,} pixels a sheet may have; lower "
+            "--size or --views, or render fewer meshes a sheet"
+        )
 
 
 def render_sheet(
@@ -108,6 +138,7 @@ def render_sheet(
     """
     if not meshes:
         raise MdError("no meshes to render")
+    check_sheet_size(len(meshes), views, size)
     rows = []
     iterator = meshes
     if progress:

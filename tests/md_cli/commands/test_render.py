@@ -82,6 +82,37 @@ def test_md_render_bad_mesh_is_one_line(tmp_path):
     assert not (tmp_path / "x.png").exists()
 
 
+def test_views_rendered_a_few_at_a_time_equal_all_at_once(mesh_files):
+    """Renders of more pixels than RENDER_CHUNK_PIXELS go in chunks: the same images."""
+    import torch
+
+    from mdcore.geometry.mesh_io import load_mesh
+    from mdcore.render.cameras import orbit_cameras
+    from mdcore.render.sheets import shaded_render
+
+    mesh = load_mesh(mesh_files[0], normalize=True)
+    cameras = orbit_cameras(5, elevation_deg=20.0, radius=2.5)
+    whole = shaded_render(mesh, cameras, 24, renderer="torch", device="cpu")
+    for chunk in (1, 2 * 24 * 24):  # a view a call; two views a call, the last one alone
+        parts = shaded_render(mesh, cameras, 24, renderer="torch", device="cpu", chunk_pixels=chunk)
+        assert torch.equal(parts, whole)
+    assert (whole < 0.98).any(dim=-1).float().mean() > 0.1
+
+
+def test_a_sheet_too_large_to_hold_is_refused_before_loading(tmp_path):
+    missing = [str(tmp_path / f"m{i}.obj") for i in range(3)]  # never read
+    args = ["render", *missing, "-o", str(tmp_path / "x.png"), "--views", "64", "--size", "4096"]
+    result = CliRunner().invoke(build_cli(), args)
+    assert result.exit_code == 1
+    assert result.output.strip() == (
+        "Error: a sheet of 3 mesh(es) x 64 views of 4096 px would be 262,404 x 12,304 px, over "
+        "the 150,000,000 pixels a sheet may have; lower --size or --views, or render fewer "
+        "meshes a sheet"
+    )
+    largest = ["render", str(tmp_path / "m.obj"), "-o", str(tmp_path / "x.png"), "--size", "4096"]
+    assert "Error: a sheet" not in CliRunner().invoke(build_cli(), largest).output
+
+
 def test_parse_count():
     assert parse_count("10k") == 10_000 and parse_count("1m") == 1_000_000
     assert parse_count("2500") == 2500 and parse_count("1.5K") == 1500
