@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import re
 import signal
 import sys
 import warnings
@@ -32,9 +33,30 @@ COMMAND_MODULES: tuple[str, ...] = (
 )
 
 
+def out_of_memory(exc: BaseException) -> str | None:
+    """One line for an allocation that failed (torch's CUDA OutOfMemoryError, its CPU
+    allocator's RuntimeError, numpy's MemoryError), else None. By class name: torch need not
+    be imported here."""
+    text = str(exc)
+    cpu = isinstance(exc, RuntimeError) and "can't allocate memory" in text
+    if not (type(exc).__name__ == "OutOfMemoryError" or isinstance(exc, MemoryError) or cpu):
+        return None
+    where = "the GPU" if "CUDA" in text else "the CPU"
+    asked = ""
+    if found := re.search(r"allocate (\d+) bytes", text):
+        asked = f" (an allocation of {int(found[1]) / 2**30:,.1f} GiB)"
+    elif found := re.search(r"allocate ([0-9.]+ [KMGTP]?iB)", text):
+        asked = f" (an allocation of {found[1]})"
+    return (
+        f"out of memory on {where}{asked}; lower --batch or the sizes asked for (--res, --size, "
+        "--views, --n), or use a device with more memory; files written before it are whole"
+    )
+
+
 class MdGroup(click.Group):
-    """Turns :class:`MdError` from any verb into one ``Error:`` line and exit code 1, and
-    Ctrl-C into one line and exit code 130 (128 + SIGINT, what shells report)."""
+    """Turns :class:`MdError` from any verb into one ``Error:`` line and exit code 1, an
+    allocation that failed into one line too, and Ctrl-C into one line and exit code 130
+    (128 + SIGINT, what shells report)."""
 
     def invoke(self, ctx: click.Context):
         try:
@@ -44,6 +66,10 @@ class MdGroup(click.Group):
         except KeyboardInterrupt:
             click.echo("md: interrupted", err=True)
             ctx.exit(130)
+        except (RuntimeError, MemoryError) as exc:
+            if (line := out_of_memory(exc)) is None:
+                raise
+            raise click.ClickException(line) from None
 
 
 @click.group(cls=MdGroup, context_settings={"help_option_names": ["-h", "--help"]})

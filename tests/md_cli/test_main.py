@@ -86,6 +86,61 @@ def test_md_error_is_one_line_without_traceback():
     )
 
 
+@pytest.mark.parametrize(
+    ("allocate", "expected"),
+    [
+        ("torch", "on the CPU (an allocation of 32,768.0 GiB)"),
+        ("numpy", "on the CPU (an allocation of 32.0 TiB)"),
+        ("cuda", "on the GPU (an allocation of 2.00 GiB)"),
+    ],
+)
+def test_running_out_of_memory_is_one_line(allocate, expected):
+    """Real allocations that fail on this machine (32 TiB), and the error torch raises for a
+    CUDA allocation that fails (no GPU here), reach the user as one line, exit code 1."""
+    import numpy as np
+    import torch
+
+    cli = build_cli()
+
+    @click.command("allocate-for-test")
+    def allocate_too_much():
+        if allocate == "torch":
+            torch.empty(2**45, dtype=torch.uint8)
+        elif allocate == "numpy":
+            np.empty(2**45, dtype=np.uint8)
+        raise torch.OutOfMemoryError(
+            "CUDA out of memory. Tried to allocate 2.00 GiB. GPU 0 has a total capacity of "
+            "79.19 GiB of which 1.06 GiB is free."
+        )
+
+    cli.add_command(allocate_too_much)
+    try:
+        result = CliRunner().invoke(cli, ["allocate-for-test"])
+    finally:
+        cli.commands.pop("allocate-for-test")
+    assert result.exit_code == 1
+    assert result.output == (
+        f"Error: out of memory {expected}; lower --batch or the sizes asked for (--res, "
+        "--size, --views, --n), or use a device with more memory; files written before it "
+        "are whole\n"
+    )
+
+
+def test_other_runtime_errors_are_not_taken_for_memory():
+    cli = build_cli()
+
+    @click.command("break-for-test")
+    def broken():
+        raise RuntimeError("mat1 and mat2 shapes cannot be multiplied")
+
+    cli.add_command(broken)
+    try:
+        result = CliRunner().invoke(cli, ["break-for-test"])
+    finally:
+        cli.commands.pop("break-for-test")
+    assert isinstance(result.exception, RuntimeError) and "mat1" in str(result.exception)
+
+
 def test_many_values_option_takes_words_up_to_the_next_option():
     @click.command()
     @click.option("--res", cls=ManyValues, type=int, default=(32,))
