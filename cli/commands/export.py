@@ -52,8 +52,10 @@ def command(run: Path | None, output: Path, opset: int, ema: bool, dtype: str) -
             )
         run = bundled_run()
 
-    # on a terminal only (disable=None): a log of the export holds its one line of result
-    with tqdm(total=len(EXPORT_STAGES), desc="export", unit="stage", disable=None) as bar:
+    # on a terminal only (disable=None): a log of the export holds its one line of result;
+    # shown after a second, so a RUN that fails to load is its error line alone
+    bar = tqdm(total=len(EXPORT_STAGES), desc="export", unit="stage", disable=None, delay=1)
+    with bar:
 
         def on_stage(name: str) -> None:
             bar.update(EXPORT_STAGES.index(name) - bar.n)

@@ -123,12 +123,13 @@ def command(
             f"{run} is an ONNX export, whose weights and precision md export fixed; drop "
             "--precision and --no-ema, or sample the run folder"
         )
+    model = _load(run, onnx, device, ema)  # a RUN that is not one fails before the bar
     batches = -(-count // batch)
     with tqdm(total=batches * steps * (2 if refine else 1), desc="sample", unit="step") as bar:
         if onnx:
-            samples, source = _sample_onnx(run, count, config, bar.update)
+            samples, source = _sample_onnx(model, count, config, bar.update)
         else:
-            samples, source = _sample_run(run, count, config, device, ema, bar.update)
+            samples, source = _sample_run(model, count, config, device, bar.update)
     lines = _write(samples, out, fmt, run, config, source)
     if preview and any(not s.mesh.is_empty for s in samples):
         from mdcore.render.sheets import render_sheet
@@ -144,12 +145,21 @@ def command(
     )
 
 
-def _sample_run(run: Path, count: int, config, device, ema: bool, on_step):
-    """The torch pipeline on a run folder: samples and their source."""
-    from mdcore.diffusion.sampling import sample
+def _load(run: Path, onnx: bool, device, ema: bool):
+    """The run's checkpoint, or for an .onnx RUN the torch-free runtime's model."""
+    if onnx:
+        from md_exporters.runtime import OnnxModel
+
+        return OnnxModel.load(run)
     from mdcore.train.checkpoint import load_checkpoint
 
-    checkpoint = load_checkpoint(run, device, ema=ema)
+    return load_checkpoint(run, device, ema=ema)
+
+
+def _sample_run(checkpoint, count: int, config, device, on_step):
+    """The torch pipeline on a run's checkpoint: samples and their source."""
+    from mdcore.diffusion.sampling import sample
+
     samples = sample(
         checkpoint.model,
         checkpoint.grid,
@@ -165,16 +175,15 @@ def _sample_run(run: Path, count: int, config, device, ema: bool, on_step):
     return samples, Source(grid.name, grid.resolution, deform_scale, checkpoint.config.step)
 
 
-def _sample_onnx(path: Path, count: int, config, on_step):
-    """The torch-free runtime on an export, batch by batch as the torch pipeline goes (sample
-    i from seed ``config.seed + i``), its numpy results turned into the same samples."""
+def _sample_onnx(model, count: int, config, on_step):
+    """The torch-free runtime on an export (an ``OnnxModel``), batch by batch as the torch
+    pipeline goes (sample i from seed ``config.seed + i``), its numpy results turned into the
+    same samples."""
     import torch
 
-    from md_exporters.runtime import OnnxModel
     from mdcore.diffusion.sampling import Sample
     from mdcore.geometry.mesh import Mesh
 
-    model = OnnxModel.load(path)
     samples = []
     for start in range(0, count, config.batch):
         seeds = [config.seed + i for i in range(start, min(count, start + config.batch))]

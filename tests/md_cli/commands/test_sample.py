@@ -97,8 +97,9 @@ def test_an_empty_sample_is_reported_not_dropped(cli, tiny_unet_run, tmp_path, m
 
 def test_bad_inputs_are_one_line(cli, tmp_path):
     result = CliRunner().invoke(cli, ["sample", str(tmp_path), "--out", str(tmp_path / "o")])
-    assert result.exit_code == 1 and "config.json is missing" in result.output
-    assert "Traceback" not in result.output
+    assert result.exit_code == 1  # the run is read before the progress bar starts
+    assert result.output.startswith(f"Error: {tmp_path / 'config.json'} is missing")
+    assert len(result.output.strip().splitlines()) == 1
     (tmp_path / "file").write_text("x")
     result = CliRunner().invoke(cli, ["sample", str(tmp_path), "--out", str(tmp_path / "file")])
     assert result.exit_code == 1 and "is a file" in result.output
