@@ -136,3 +136,16 @@ def refine_option(what: str = "the offsets"):
 ema_option = click.option(
     "--ema/--no-ema", default=True, show_default=True, help="EMA or raw weights."
 )
+
+
+def run_or_bundled(run: Path | None, ema: bool) -> Path:
+    """RUN, or without one the bundled chair model's run folder (docs/model-card.md).
+
+    :raises MdError: no RUN with ``--no-ema``: the bundled model ships its EMA weights only."""
+    if run is not None:
+        return run
+    if not ema:
+        raise MdError("the bundled model ships its EMA weights only; drop --no-ema or give a RUN")
+    from md_models import bundled_run
+
+    return bundled_run()

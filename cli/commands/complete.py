@@ -21,6 +21,7 @@ from md_cli.options import (
     overwrite_option,
     precision_option,
     refine_option,
+    run_or_bundled,
 )
 from mdcore.errors import MdError
 from mdcore.fit.config import PRESETS
@@ -31,7 +32,7 @@ TILE = 256
 
 
 @click.command("complete")
-@click.argument("run", type=click.Path(path_type=Path))
+@click.argument("run", required=False, type=click.Path(path_type=Path))
 @click.option("--out", "-o", required=True, type=click.Path(path_type=Path), help="Output folder.")
 @click.option(
     "--mesh",
@@ -120,7 +121,8 @@ def command(
     ema,
     overwrite,
 ) -> None:
-    """Complete N shapes from one view with a trained RUN (a folder md train wrote).
+    """Complete N shapes from one view with a trained RUN (a folder md train wrote; without
+    RUN, the bundled chair model).
 
     The view is a depth image: rendered from a mesh (--mesh FILE --view K) or a real one
     (--depth IMAGE --camera CAMERA.json). md fits a grid to that view alone, holds the grid
@@ -137,6 +139,7 @@ def command(
 
     \b
     Example:
+      md complete --mesh chairs/chair_0007.obj --view 1 --n 4 --out done
       md complete runs/chairs --mesh chairs/chair_0007.obj --view 1 --n 4 --out done
       md complete runs/chairs --depth done/depth.npy --camera done/camera.json --out again
       md complete runs/chairs --depth scan.png --camera scan.json --free-last 5 --out scan
@@ -165,7 +168,7 @@ def command(
         batch=batch,
         seed=seed,
     )
-    checkpoint = load_checkpoint(run, device, ema=ema)
+    checkpoint = load_checkpoint(run_or_bundled(run, ema), device, ema=ema)
     grid, deform_scale = checkpoint.grid, checkpoint.config.deform_scale
     if mesh_file is not None:
         source, view = _mesh_view(mesh_file, view_index or 0, size or 128, renderer, device, out)

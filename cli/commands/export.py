@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from mdcore.errors import MdError
+from md_cli.options import ema_option, run_or_bundled
 
 
 @click.command("export")
@@ -21,7 +21,7 @@ from mdcore.errors import MdError
     help="model.onnx",
 )
 @click.option("--opset", default=18, show_default=True, type=click.IntRange(17, 23))
-@click.option("--ema/--no-ema", default=True, show_default=True, help="EMA or raw weights.")
+@ema_option
 @click.option("--dtype", type=click.Choice(["fp32", "fp16"]), default="fp32", show_default=True)
 def command(run: Path | None, output: Path, opset: int, ema: bool, dtype: str) -> None:
     """Export the denoiser of RUN to ONNX and check it against torch with onnxruntime;
@@ -43,14 +43,7 @@ def command(run: Path | None, output: Path, opset: int, ema: bool, dtype: str) -
 
     from md_exporters.export import EXPORT_STAGES, export_onnx
 
-    if run is None:
-        from md_models import bundled_run
-
-        if not ema:
-            raise MdError(
-                "the bundled model ships its EMA weights only; drop --no-ema or give a RUN"
-            )
-        run = bundled_run()
+    run = run_or_bundled(run, ema)
 
     # on a terminal only (disable=None): a log of the export holds its one line of result;
     # shown after a second, so a RUN that fails to load is its error line alone

@@ -18,6 +18,7 @@ from md_cli.options import (
     overwrite_option,
     precision_option,
     refine_option,
+    run_or_bundled,
 )
 from mdcore.errors import MdError
 
@@ -27,7 +28,7 @@ STRIP_TILE = 160
 
 
 @click.command("interpolate")
-@click.argument("run", type=click.Path(path_type=Path))
+@click.argument("run", required=False, type=click.Path(path_type=Path))
 @click.option("--out", "-o", required=True, type=click.Path(path_type=Path), help="Output folder.")
 @click.option(
     "--seeds",
@@ -50,8 +51,8 @@ def command(
     run, out, seeds, frames, steps, device, precision, fmt, refine, cleanup, ema, overwrite
 ) -> None:
     """Interpolate between the shapes of two seeds with a trained RUN (a folder md train
-    wrote): DDIM with eta 0 from the spherical interpolation (slerp) of the two seeds'
-    starting noises, refined as md sample refines.
+    wrote; without RUN, the bundled chair model): DDIM with eta 0 from the spherical
+    interpolation (slerp) of the two seeds' starting noises, refined as md sample refines.
 
     The first and the last frame are md sample's shapes of the two seeds (md sample --seed
     S --n 1 --sampler ddim --eta 0, same steps). Writes OUT/frame_XXXX.<format> and
@@ -60,6 +61,7 @@ def command(
 
     \b
     Example:
+      md interpolate --seeds 1 2 --frames 8 --out lerp
       md interpolate runs/chairs --seeds 1 2 --frames 8 --out lerp
       md interpolate runs/chairs --seeds 3 9 --frames 16 --steps 50 --device cuda -o lerp
     """
@@ -83,7 +85,7 @@ def command(
         cleanup=CleanupConfig() if cleanup else None,
         precision=precision,
     )
-    checkpoint = load_checkpoint(run, device, ema=ema)
+    checkpoint = load_checkpoint(run_or_bundled(run, ema), device, ema=ema)
     with tqdm(total=frames * steps * (2 if refine else 1), desc="interpolate", unit="step") as bar:
         result = interpolate(
             checkpoint.model,

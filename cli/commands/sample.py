@@ -20,6 +20,7 @@ from md_cli.options import (
     overwrite_option,
     precision_option,
     refine_option,
+    run_or_bundled,
 )
 from mdcore.errors import MdError
 
@@ -95,14 +96,7 @@ def command(
     from mdcore.geometry.cleanup import CleanupConfig
 
     check_out_folder(out, "samples.jsonl", overwrite)
-    if run is None:
-        from md_models import bundled_run
-
-        if not ema:
-            raise MdError(
-                "the bundled model ships its EMA weights only; drop --no-ema or give a RUN"
-            )
-        run = bundled_run()
+    run = run_or_bundled(run, ema)
     from mdcore import registry
 
     sampler = registry.pick("sampler", sampler, device)

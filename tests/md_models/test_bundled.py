@@ -58,11 +58,35 @@ def test_the_export_is_the_checkpoint_it_came_from():
     assert np.linalg.norm(got - expected) <= 1e-4 * np.linalg.norm(expected)
 
 
-@pytest.mark.parametrize("verb", [["sample", "--n", "1", "--out"], ["export", "-o"]])
+@pytest.mark.parametrize(
+    "verb",
+    [
+        ["sample", "--n", "1", "--out"],
+        ["export", "-o"],
+        ["interpolate", "--out"],
+        ["complete", "--mesh", "{mesh}", "--out"],
+    ],
+)
 def test_the_raw_weights_of_the_bundled_model_are_refused_in_one_line(verb, tmp_path):
+    import trimesh
+
+    mesh = tmp_path / "box.obj"
+    trimesh.creation.box((0.5, 0.6, 0.4)).export(mesh)
+    verb = [word.format(mesh=mesh) for word in verb]
     result = run_md(*verb, str(tmp_path / "out"), "--no-ema")
     assert result.returncode == 1
     assert result.stderr.strip().splitlines()[-1] == (
         "Error: the bundled model ships its EMA weights only; drop --no-ema or give a RUN"
     )
     assert "Traceback" not in result.stderr
+
+
+def test_interpolate_without_a_run_interpolates_the_bundled_model(tmp_path):
+    args = ["--frames", "2", "--steps", "2", "--no-refine", "--device", "cpu"]
+    assert run_md("interpolate", *args, "--out", str(tmp_path / "a")).returncode == 0
+    assert (
+        run_md("interpolate", str(bundled_run()), *args, "--out", str(tmp_path / "b")).returncode
+        == 0
+    )
+    for frame in ("frame_0000.obj", "frame_0001.obj"):
+        assert (tmp_path / "a" / frame).read_bytes() == (tmp_path / "b" / frame).read_bytes()
