@@ -14,7 +14,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 
 tests() {
   python3 -m pytest -q -p no:cacheprovider tests/md_plugins/extractors tests/md_plugins/renderers \
-      tests/mdcore/render -k "cuda or gpu" 2>&1 | tail -3
+      tests/mdcore/render tests/mdcore/diffusion -k "cuda or gpu" 2>&1 | tail -3
 }
 peak() {
   echo "## bf16 matrix rate (8192^3, median of 10)"

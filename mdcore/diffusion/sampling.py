@@ -83,10 +83,18 @@ def make_sampler(config: SampleConfig, schedule: NoiseSchedule):
 
 def eps_predictor(model: torch.nn.Module, precision: str) -> Callable:
     """``predict_eps(x, t)`` for the generation loop: the network without autograd, in bf16
-    autocast when asked, returning x's dtype."""
+    autocast when asked, returning x's dtype.
+
+    On CUDA the model's 5-D weights (3-D convolutions) are made channels-last, in place:
+    cuDNN runs them 15-25% faster so without autograd (the paper U-Net's compiled forward at
+    R=64, batch 16: 230 ms against 272 on an H200), where training's backward is slower so
+    (259 ms a step against 207; docs/benchmarks.md). Call it before the first step of a
+    compiled model, which traces the weights as they are then."""
     device_type = next(model.parameters()).device.type
     # every step has the same shapes: let cuDNN time its convolution algorithms once
     torch.backends.cudnn.benchmark = device_type == "cuda"
+    if device_type == "cuda":
+        model.to(memory_format=torch.channels_last_3d)
 
     def predict(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         with torch.autocast(device_type, dtype=torch.bfloat16, enabled=precision == "bf16"):

@@ -197,11 +197,12 @@ class UNet3D(nn.Module):
     #: ``auto`` ranks the U-Net (the paper's network) above the graph net
     priority = 20
     config_class = UNet3DConfig
-    #: device types whose lattice runs channels-last (NDHWC): oneDNN's 3-D convolutions are
-    #: fastest in it (1.5x per call for ``compact`` at R=32 on a 2-core CPU); cuDNN's were not
-    #: (paper preset, R=64, H200s of equal matrix rate: eager sampling 20% and training 7-10%
-    #: slower than NCDHW; docs/benchmarks.md). Weights and the [B, V, 4] interface are alike
-    #: either way.
+    #: device types whose lattice runs channels-last (NDHWC) with the weights as they are:
+    #: oneDNN's 3-D convolutions are fastest so (1.5x per call for ``compact`` at R=32 on a
+    #: 2-core CPU); cuDNN's were not (paper preset, R=64, H200: eager sampling 20% and
+    #: training 7-10% slower than NCDHW; docs/benchmarks.md). Weights made channels-last
+    #: (``model.to(memory_format=torch.channels_last_3d)``, as sampling on CUDA does) take
+    #: the lattice channels-last on any device. The [B, V, 4] interface is alike either way.
     channels_last: frozenset[str] = frozenset({"cpu"})
 
     def __init__(self, grid: TetGrid, config: UNet3DConfig | None = None) -> None:
@@ -251,7 +252,8 @@ class UNet3D(nn.Module):
         mask = self.mask.expand(x.shape[0], -1, -1, -1, -1)
         values = to_lattice(self.grid, x, self.sites)
         lattice = F.pad(torch.cat([values, mask], dim=1), (0, self.pad) * 3)
-        if lattice.device.type in self.channels_last:
+        weights_last = self.conv_in.weight.is_contiguous(memory_format=torch.channels_last_3d)
+        if weights_last or lattice.device.type in self.channels_last:
             return lattice.contiguous(memory_format=torch.channels_last_3d)
         return lattice
 

@@ -232,6 +232,15 @@ def test_the_unet_computes_the_same_in_either_lattice_layout():
     assert torch.allclose(first, second, rtol=1e-10, atol=1e-12)
     assert first.abs().max() > 0.1
 
+    # weights made channels-last take the lattice channels-last on any device (sampling on
+    # CUDA makes them so), with the same result
+    model.to(memory_format=torch.channels_last_3d)
+    lattice = model._lattice_input(x)
+    assert lattice.is_contiguous(memory_format=torch.channels_last_3d)
+    assert not lattice.is_contiguous()
+    with torch.no_grad():
+        assert torch.allclose(model(x, t), first, rtol=1e-10, atol=1e-12)
+
 
 @pytest.mark.parametrize("cls", DENOISERS)
 def test_a_compiled_denoiser_on_a_new_device_is_compiled_once(cls):
