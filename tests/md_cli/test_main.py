@@ -14,6 +14,16 @@ from md_cli.options import ManyValues
 from tests.conftest import run_md
 
 
+def invoke_verb(body):
+    """``body`` run as a throw-away verb of the md group, as a user's command line would."""
+    cli = build_cli()
+    cli.add_command(click.command("verb-for-test")(body))
+    try:
+        return CliRunner().invoke(cli, ["verb-for-test"])
+    finally:
+        cli.commands.pop("verb-for-test")
+
+
 def test_version_and_help():
     result = run_md("--version")
     assert result.returncode == 0 and result.stdout.strip() == f"md, version {mdcore.__version__}"
@@ -69,17 +79,10 @@ def test_a_folder_of_earlier_results_is_refused_first_and_left_alone(tmp_path, v
 
 
 def test_md_error_is_one_line_without_traceback():
-    cli = build_cli()
-
-    @click.command("fail-for-test")
     def fail():
         raise mdcore.MdError("grid record was fitted on bcc-32 but the checkpoint expects bcc-64")
 
-    cli.add_command(fail)
-    try:
-        result = CliRunner().invoke(cli, ["fail-for-test"])
-    finally:
-        cli.commands.pop("fail-for-test")
+    result = invoke_verb(fail)
     assert result.exit_code == 1
     assert result.output == (
         "Error: grid record was fitted on bcc-32 but the checkpoint expects bcc-64\n"
@@ -100,9 +103,6 @@ def test_running_out_of_memory_is_one_line(allocate, expected):
     import numpy as np
     import torch
 
-    cli = build_cli()
-
-    @click.command("allocate-for-test")
     def allocate_too_much():
         if allocate == "torch":
             torch.empty(2**45, dtype=torch.uint8)
@@ -113,11 +113,7 @@ def test_running_out_of_memory_is_one_line(allocate, expected):
             "79.19 GiB of which 1.06 GiB is free."
         )
 
-    cli.add_command(allocate_too_much)
-    try:
-        result = CliRunner().invoke(cli, ["allocate-for-test"])
-    finally:
-        cli.commands.pop("allocate-for-test")
+    result = invoke_verb(allocate_too_much)
     assert result.exit_code == 1
     assert result.output == (
         f"Error: out of memory {expected}; lower --batch or the sizes asked for (--res, "
@@ -127,17 +123,10 @@ def test_running_out_of_memory_is_one_line(allocate, expected):
 
 
 def test_other_runtime_errors_are_not_taken_for_memory():
-    cli = build_cli()
-
-    @click.command("break-for-test")
     def broken():
         raise RuntimeError("mat1 and mat2 shapes cannot be multiplied")
 
-    cli.add_command(broken)
-    try:
-        result = CliRunner().invoke(cli, ["break-for-test"])
-    finally:
-        cli.commands.pop("break-for-test")
+    result = invoke_verb(broken)
     assert isinstance(result.exception, RuntimeError) and "mat1" in str(result.exception)
 
 
@@ -157,17 +146,10 @@ def test_many_values_option_takes_words_up_to_the_next_option():
 
 
 def test_ctrl_c_in_any_verb_is_one_line_and_exit_code_130():
-    cli = build_cli()
-
-    @click.command("interrupt-for-test")
     def interrupt():
         raise KeyboardInterrupt
 
-    cli.add_command(interrupt)
-    try:
-        result = CliRunner().invoke(cli, ["interrupt-for-test"])
-    finally:
-        cli.commands.pop("interrupt-for-test")
+    result = invoke_verb(interrupt)
     assert (result.exit_code, result.output) == (130, "md: interrupted\n")
 
 
