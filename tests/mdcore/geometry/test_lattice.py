@@ -7,7 +7,7 @@ import torch
 
 from md_plugins.grids.bcc import build
 from mdcore.errors import MdError
-from mdcore.geometry.lattice import from_lattice, site_mask, to_lattice
+from mdcore.geometry.lattice import flat_index, from_lattice, site_mask, to_lattice
 
 
 @pytest.fixture(scope="module")
@@ -86,3 +86,16 @@ def test_bad_shapes_are_md_errors(grid):
         from_lattice(grid, torch.zeros(1, 4, 8, 8, 9))
     with pytest.raises(MdError, match=r"\[B, 126, C\]"):
         to_lattice(grid, torch.zeros(126, 4))
+
+
+def test_an_index_given_is_the_one_used(grid):
+    """A network passes its own copy of flat_index (a buffer); the functions must read that
+    one, not look the grid's up again. Shown with another index: the first vertex's site
+    given to every vertex."""
+    x = torch.arange(1.0, grid.num_verts + 1).reshape(1, -1, 1)
+    first = flat_index(grid)[:1].expand(grid.num_verts)
+    lattice = to_lattice(grid, x, first)
+    assert torch.count_nonzero(lattice) == 1  # every write went to the one site
+    gathered = from_lattice(grid, to_lattice(grid, x), first)
+    assert torch.equal(gathered, torch.ones_like(x))  # every vertex read the first one's site
+    assert torch.equal(from_lattice(grid, to_lattice(grid, x)), x)
