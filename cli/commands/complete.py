@@ -9,7 +9,6 @@ from pathlib import Path
 import click
 import numpy as np
 
-from md_cli.generated import write_log, write_state
 from md_cli.options import (
     SEED,
     check_out_folder,
@@ -146,6 +145,7 @@ def command(
     """
     from tqdm import tqdm
 
+    from md_cli.generated import write_log, write_state
     from mdcore import registry
     from mdcore.diffusion.completion import view_condition
     from mdcore.diffusion.generation import grids_to_meshes

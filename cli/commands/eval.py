@@ -9,13 +9,10 @@ import click
 
 from md_cli.options import device_option
 from md_cli.progress import shape_bar
-from mdcore.eval.generative import (
-    EMD_METHODS,
-    SCALES,
-    evaluate,
-    find_shapes,
-    load_shapes,
-)
+
+#: mdcore.eval.generative.EMD_METHODS, spelt out: that module imports torch and trimesh, which
+#: md --help need not wait for (a test keeps the two equal)
+EMD_METHODS = ("approx", "exact")
 
 
 @click.command("eval")
@@ -65,6 +62,8 @@ def command(gen: Path, ref: Path, points: int, as_json: bool, device, emd: str, 
       md eval samples chairs --device cuda
       md eval samples chairs --points 512 --emd exact --json
     """
+    from mdcore.eval.generative import SCALES, evaluate, find_shapes, load_shapes
+
     gen_paths, ref_paths = find_shapes(gen), find_shapes(ref)
     with shape_bar(len(gen_paths) + len(ref_paths), "load") as bar:
         gen_clouds = load_shapes(gen_paths, points, seed=seed, on_shape=lambda: bar.update(1))

@@ -7,9 +7,6 @@ from pathlib import Path
 import click
 
 from md_cli.options import component_option
-from mdcore.geometry.cleanup import CleanupConfig
-from mdcore.geometry.mesh_io import check_mesh_output, save_mesh
-from mdcore.records.record import load_record, record_to_mesh
 
 
 @click.command("extract")
@@ -38,6 +35,10 @@ def command(record: Path, output: Path, postprocess: bool, extractor: str) -> No
       md extract grids/chair_0000.safetensors -o chair.obj
       md extract grids/chair_0000.safetensors -o chair_raw.ply --raw
     """
+    from mdcore.geometry.cleanup import CleanupConfig
+    from mdcore.geometry.mesh_io import check_mesh_output, save_mesh
+    from mdcore.records.record import load_record, record_to_mesh
+
     check_mesh_output(output)  # before extracting, which takes long at large R
     mesh = record_to_mesh(
         load_record(record), extractor=extractor, cleanup=CleanupConfig() if postprocess else None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 from tqdm import tqdm
@@ -14,16 +15,9 @@ from md_cli.progress import shape_bar
 from mdcore import registry
 from mdcore.atomic import ensure_folder
 from mdcore.fit.config import PRESETS, fit_config
-from mdcore.fit.dataset import (
-    FitInterrupted,
-    FitStopped,
-    FitSummary,
-    Shard,
-    check_same_grid,
-    find_sources,
-    fit_dataset,
-)
-from mdcore.fit.fitter import make_fitter
+
+if TYPE_CHECKING:
+    from mdcore.fit.dataset import FitSummary, Shard
 
 
 def _default_shard() -> str:
@@ -83,6 +77,10 @@ def command(
       md fit chairs --out chair-grids --set w_normal=2 --set sdf_reg=0.1,0.005
       md fit shapenet/03001627 --out grids --device cuda --batch 16 --shard 0/4
     """
+    # imported here: torch and trimesh, which md --help need not wait for
+    from mdcore.fit.dataset import FitInterrupted, FitStopped, Shard, check_same_grid, find_sources
+    from mdcore.fit.fitter import make_fitter
+
     run_device = device
     config = fit_config(preset, iters=iters, **{"init": init, **settings})
     take = Shard.parse(shard or _default_shard())
@@ -115,6 +113,8 @@ def command(
 
 
 def _fit(sources, out: Path, fitter, batch: int, take: Shard) -> FitSummary:
+    from mdcore.fit.dataset import fit_dataset
+
     with shape_bar(len(take.select(sources)), "fit") as bar:
 
         def show(summary):

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import click
 
-from md_cli.generated import write_log, write_state
 from md_cli.options import (
     SEED,
     ManyValues,
@@ -67,6 +66,7 @@ def command(
     """
     from tqdm import tqdm
 
+    from md_cli.generated import write_log, write_state
     from mdcore.diffusion.interpolation import interpolate
     from mdcore.diffusion.sampling import SampleConfig
     from mdcore.geometry.cleanup import CleanupConfig

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
 
 import click
@@ -9,6 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 import mdcore
+from md_cli.commands.bench import BENCH_MODULES
 from md_cli.main import build_cli
 from md_cli.options import ManyValues
 from tests.conftest import run_md
@@ -33,11 +36,39 @@ def test_version_and_help():
 
 
 def _verbs(group: click.Group, prefix: str = ""):
-    for name, command in group.commands.items():
+    context = click.Context(group)
+    for name in group.list_commands(context):
+        command = group.get_command(context, name)
         if isinstance(command, click.Group):
             yield from _verbs(command, f"{prefix}{name} ")
         else:
             yield f"{prefix}{name}", command
+
+
+def test_md_help_waits_for_no_mesh_or_science_library():
+    """Verbs import trimesh and scipy (and md bench its timers) when they run: md --help
+    took 5.5 s with them, 3.6 without, of which torch, imported by the plugins, is most."""
+    code = (
+        "import sys; from md_cli.main import build_cli; build_cli(); "
+        "print(sorted({'trimesh', 'scipy', 'md_cli.bench.train'} & set(sys.modules)))"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"
+
+
+def test_every_md_bench_verb_is_listed_and_runs_from_its_module():
+    bench = build_cli().commands["bench"]
+    context = click.Context(bench)
+    assert bench.list_commands(context) == sorted(
+        module.rsplit(".", 1)[1] for module in BENCH_MODULES
+    )
+    for name in bench.list_commands(context):
+        command = bench.get_command(context, name)
+        assert command.name == name and command.help
+    assert bench.get_command(context, "nonsense") is None
+    result = CliRunner().invoke(build_cli(), ["bench", "nonsense"])
+    assert result.exit_code == 2 and "No such command 'nonsense'" in result.output
 
 
 def test_every_verb_that_writes_names_its_output_out_and_o():

@@ -102,3 +102,10 @@ def test_help_has_an_example(md):
     result = md("eval", "--help")
     assert result.exit_code == 0
     assert "Example:" in result.output and "md eval samples chairs" in result.output
+
+
+def test_the_emd_choices_are_the_ones_evaluate_takes():
+    from md_cli.commands import eval as eval_command
+    from mdcore.eval.generative import EMD_METHODS
+
+    assert eval_command.EMD_METHODS == EMD_METHODS
