@@ -138,6 +138,10 @@ ema_option = click.option(
 )
 
 
+#: what md train and md sample say before the first step of a compiled network
+COMPILE_NOTE = "torch.compile builds the network in the first steps: minutes, not ms"
+
+
 def run_or_bundled(run: Path | None, ema: bool) -> Path:
     """RUN, or without one the bundled chair model's run folder (docs/model-card.md).
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import click
 
 from md_cli.options import (
+    COMPILE_NOTE,
     SEED,
     check_out_folder,
     cleanup_option,
@@ -51,6 +52,14 @@ class Source:
 @cleanup_option
 @ema_option
 @click.option("--preview/--no-preview", default=True, show_default=True)
+@click.option(
+    "--compile/--no-compile",
+    "compile_",
+    default=False,
+    show_default=True,
+    help="Run the network through torch.compile: minutes first, then faster steps (a GPU "
+    "and many samples).",
+)
 @overwrite_option
 def command(
     run,
@@ -68,6 +77,7 @@ def command(
     cleanup,
     ema,
     preview,
+    compile_,
     overwrite,
 ) -> None:
     """Sample N shapes from a trained RUN (a folder md train wrote, or a model.onnx that md
@@ -80,14 +90,15 @@ def command(
 
     A RUN ending in .onnx is sampled by the torch-free runtime (numpy + onnxruntime on the
     CPU, the model.json beside it read for grid and schedule); with a deterministic sampler
-    (ddim, eta 0) it gives the run's shapes. --precision and --no-ema do not apply to it: the
-    export fixed both.
+    (ddim, eta 0) it gives the run's shapes. --precision, --no-ema and --compile do not apply
+    to it: the export fixed the first two, and onnxruntime runs it.
 
     \b
     Example:
       md sample --n 8 --out chairs
       md sample runs/chairs --n 16 --out samples
       md sample runs/chairs --n 64 --sampler ddpm --steps 1000 --batch 32 --device cuda -o s
+      md sample runs/chairs --n 512 --batch 16 --device cuda --precision bf16 --compile -o s
       md sample chairs.onnx --n 4 --steps 50 --out samples
     """
     from tqdm import tqdm
@@ -110,14 +121,18 @@ def command(
         precision=precision,
         batch=batch,
         seed=seed,
+        compile=compile_,
     )
     onnx = run.suffix == ".onnx"
-    if onnx and (precision != "fp32" or not ema):
+    if onnx and (precision != "fp32" or not ema or compile_):
         raise MdError(
-            f"{run} is an ONNX export, whose weights and precision md export fixed; drop "
-            "--precision and --no-ema, or sample the run folder"
+            f"{run} is an ONNX export, whose weights and precision md export fixed and which "
+            "onnxruntime runs; drop --precision, --no-ema and --compile, or sample the run "
+            "folder"
         )
     model = _load(run, onnx, device, ema)  # a RUN that is not one fails before the bar
+    if compile_:
+        click.echo(COMPILE_NOTE)
     batches = -(-count // batch)
     with tqdm(total=batches * steps * (2 if refine else 1), desc="sample", unit="step") as bar:
         if onnx:

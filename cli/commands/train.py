@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 from tqdm import tqdm
 
-from md_cli.options import component_option, device_option
+from md_cli.options import COMPILE_NOTE, component_option, device_option
 from mdcore.diffusion.denoiser import PRECISIONS
 from mdcore.train import distributed
 from mdcore.train.data import GridDataset
@@ -124,7 +124,7 @@ def command(data, out, denoiser, preset, resume, device, tensorboard, **options)
                 f"on {session.device} -> {out}"
             )
             if session.train_config.compile and config.step < steps:
-                click.echo("torch.compile builds the network in the first steps: minutes, not ms")
+                click.echo(COMPILE_NOTE)
         if config.step >= steps:
             if info.is_main:
                 click.echo(f"{out} is already at step {config.step}; pass a larger --steps")

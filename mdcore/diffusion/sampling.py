@@ -34,6 +34,8 @@ class SampleConfig:
     :ivar steps: sampling steps (each pass; refinement runs a second pass).
     :ivar refine: regenerate the offsets with the rounded SDFs held fixed.
     :ivar cleanup: remove small parts and smooth the meshes (None: raw extraction).
+    :ivar compile: run the network through ``torch.compile``: minutes of compiling first,
+        then each step faster (on a GPU; docs/generation.md says when it pays).
     """
 
     sampler: str = "ddim"
@@ -45,6 +47,7 @@ class SampleConfig:
     batch: int = 8
     seed: int = 0
     extractor: str = "auto"
+    compile: bool = False
 
     def __post_init__(self) -> None:
         check_precision(self.precision)
@@ -148,7 +151,9 @@ class Pipeline:
         self.sampler = make_sampler(config, schedule)
         name = registry.pick("extractor", config.extractor, device)
         self.extractor = registry.get("extractor", name)()
-        self.predict = eps_predictor(model, config.precision)
+        self.predict = eps_predictor(
+            torch.compile(model) if config.compile else model, config.precision
+        )
 
     def run(
         self,

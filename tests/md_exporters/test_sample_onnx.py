@@ -44,7 +44,7 @@ def test_sample_from_an_export_writes_what_a_run_would(exported, tmp_path):
         assert len(mesh.faces) == line["faces"] > 0
 
 
-@pytest.mark.parametrize("option", [["--precision", "bf16"], ["--no-ema"]])
+@pytest.mark.parametrize("option", [["--precision", "bf16"], ["--no-ema"], ["--compile"]])
 def test_options_an_export_fixed_are_refused(exported, tmp_path, option):
     result = md_sample(str(exported.onnx), "--out", str(tmp_path), "--n", "1", *option)
     assert result.exit_code == 1

@@ -150,3 +150,20 @@ def test_a_third_party_sampler_is_usable(tiny_unet_run, example_plugin, tmp_path
         for line in lines
         if line["mesh"]
     )
+
+
+def test_compile_wraps_the_network_once_and_says_so(cli, tiny_unet_run, tmp_path, monkeypatch):
+    """--compile runs the network through torch.compile (a stand-in here: a real one needs a
+    C++ toolchain), says first that compiling takes minutes, and samples what it would
+    without (the stand-in is the network itself)."""
+    wrapped = []
+    monkeypatch.setattr(torch, "compile", lambda module: wrapped.append(module) or module)
+    common = ("--n", "2", "--steps", "3", "--batch", "2", "--no-preview")
+    result = sample(cli, tiny_unet_run, tmp_path / "compiled", *common, "--compile")
+    assert "torch.compile builds the network in the first steps" in result.output
+    assert len(wrapped) == 1 and isinstance(wrapped[0], torch.nn.Module)
+    plain = sample(cli, tiny_unet_run, tmp_path / "plain", *common)
+    assert "torch.compile" not in plain.output and len(wrapped) == 1
+    for name in ("sample_0000.obj", "sample_0001.obj"):
+        compiled_mesh = (tmp_path / "compiled" / name).read_bytes()
+        assert compiled_mesh == (tmp_path / "plain" / name).read_bytes()
