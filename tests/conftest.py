@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import os
 import subprocess
 import sys
@@ -82,6 +83,14 @@ def run_md(*args: str, env: dict[str, str] | None = None, pythonpath: Path | Non
         env=full_env,
         timeout=300,
     )
+
+
+def modules_after(statements: str, names: tuple[str, ...]) -> list[str]:
+    """Which of the modules ``names`` a fresh interpreter holds after ``statements``."""
+    code = f"import sys\n{statements}\nprint(sorted(set({names!r}) & set(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    return ast.literal_eval(out.stdout)
 
 
 @pytest.fixture(scope="session")

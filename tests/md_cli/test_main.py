@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import time
 
 import click
@@ -14,7 +12,7 @@ import mdcore
 from md_cli.commands.bench import BENCH_MODULES
 from md_cli.main import build_cli
 from md_cli.options import ManyValues
-from tests.conftest import run_md
+from tests.conftest import modules_after, run_md
 
 
 def invoke_verb(body):
@@ -48,13 +46,8 @@ def _verbs(group: click.Group, prefix: str = ""):
 def test_md_help_waits_for_no_mesh_or_science_library():
     """Verbs import trimesh and scipy (and md bench its timers) when they run: md --help
     took 5.5 s with them, 3.6 without, of which torch, imported by the plugins, is most."""
-    code = (
-        "import sys; from md_cli.main import build_cli; build_cli(); "
-        "print(sorted({'trimesh', 'scipy', 'md_cli.bench.train'} & set(sys.modules)))"
-    )
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
-    assert result.stdout.strip() == "[]"
+    start_up = "from md_cli.main import build_cli; build_cli()"
+    assert modules_after(start_up, ("trimesh", "scipy", "md_cli.bench.train")) == []
 
 
 def test_every_md_bench_verb_is_listed_and_runs_from_its_module():

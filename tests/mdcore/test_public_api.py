@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import mdcore
+from tests.conftest import modules_after
 
 MDCORE = Path(mdcore.__file__).parent
 
@@ -57,12 +58,7 @@ def test_import_works_with_torch_blocked():
 
 
 def test_import_does_not_load_the_pipeline_modules():
-    code = (
-        "import sys, mdcore; "
-        "print(sorted(m for m in ('torch', 'trimesh', 'mdcore.fit.fitter') if m in sys.modules))"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    assert modules_after("import mdcore", ("torch", "trimesh", "mdcore.fit.fitter")) == []
 
 
 def _imported_modules(path: Path) -> set[str]:
