@@ -35,7 +35,7 @@ def _other_entries(params: Path) -> list[dict]:
     for number, line in enumerate(params.read_text(errors="replace").splitlines(), 1):
         try:
             entry = json.loads(line)
-        except ValueError:
+        except (ValueError, RecursionError):  # as the manifest reader: nesting past the stack
             entry = None
         if not isinstance(entry, dict) or not isinstance(entry.get("file"), str):
             raise MdError(
