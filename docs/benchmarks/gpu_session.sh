@@ -38,6 +38,9 @@ probe() {
 probe_train() {
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only "train compiled"
 }
+profile() {  # where the GPU time of a compiled training step and forward goes
+  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only profile
+}
 train_paper() {
   echo "## train, paper"
   md bench train --denoiser unet3d --preset paper --res 64 --batch 4 --precision fp32 bf16 \

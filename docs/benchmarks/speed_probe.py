@@ -5,9 +5,10 @@ NCDHW, in NDHWC (channels-last, weights too) and as conv2d over depth slices (tw
 ``unet3d`` denoiser's forward (sampling: no autograd, batch --batch) eager and compiled in
 both layouts, with bf16 weights, and compiled with its 3x3x3 convolutions as depth-slice
 conv2d; the full training step (:class:`mdcore.train.loop.Trainer`) compiled in both layouts
-and with the slices. Prints one table. Run on the GPU machine by
-docs/benchmarks/gpu_session.sh (sections ``probe``, ``probe_train``); on a CPU it times the
-same variants.
+and with the slices; and where the GPU time of a compiled training step and a compiled
+forward goes (``profile ...``: kernel time by kind, from ``torch.profiler``). Prints one
+table. Run on the GPU machine by docs/benchmarks/gpu_session.sh (sections ``probe``,
+``probe_train``, ``profile``); on a CPU it times the same variants.
 
     python docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda
 """
@@ -147,6 +148,80 @@ def train_ms(
     return median_ms(lambda: trainer.step(x, next(steps)), device, 4, args.repeats)
 
 
+#: kernel-name fragments by kind, first match wins (cuDNN/CUTLASS names vary by card)
+KINDS = (
+    ("attention", ("flash", "fmha", "attention")),
+    ("optimizer", ("adam", "multi_tensor", "foreach", "lerp", "norm_kernel")),
+    ("conv wgrad", ("wgrad", "dgrad_engine", "bwd_filter", "wgrad_alg")),
+    ("conv dgrad", ("dgrad", "bwd_data")),
+    ("convolution", ("conv", "xmma", "implicit", "cudnn", "sm90", "sm80", "gemm", "cutlass")),
+    ("triton (fused)", ("triton",)),
+    ("copy / cast", ("copy", "elementwise_kernel", "cast", "fill")),
+)
+
+
+def kernel_kind(name: str) -> str:
+    lowered = name.lower()
+    for kind, fragments in KINDS:
+        if any(fragment in lowered for fragment in fragments):
+            return kind
+    return "other"
+
+
+def breakdown(call, device, calls: int = 3) -> float:
+    """Profiles ``calls`` calls of ``call`` after a warm-up; prints the device time by kernel
+    kind and the top kernels (on a CPU: the operators' own CPU time); returns ms per call."""
+    from torch.profiler import ProfilerActivity, profile
+
+    cuda = device.type == "cuda"
+    for _ in range(3):
+        call()
+    if cuda:
+        torch.cuda.synchronize(device)
+    with profile(activities=[ProfilerActivity.CUDA if cuda else ProfilerActivity.CPU]) as prof:
+        for _ in range(calls):
+            call()
+        if cuda:
+            torch.cuda.synchronize(device)
+    by_kind: dict[str, float] = {}
+    by_name: dict[str, float] = {}
+    for event in prof.key_averages():
+        us = event.self_device_time_total if cuda else event.self_cpu_time_total
+        if us > 0:
+            by_name[event.key] = by_name.get(event.key, 0.0) + us
+            kind = kernel_kind(event.key)
+            by_kind[kind] = by_kind.get(kind, 0.0) + us
+    total = sum(by_kind.values())
+    for kind, us in sorted(by_kind.items(), key=lambda item: -item[1]):
+        print(f"  {kind:16s} {us / calls / 1e3:8.1f} ms  {100 * us / total:5.1f}%")
+    for name, us in sorted(by_name.items(), key=lambda item: -item[1])[:12]:
+        print(f"    {us / calls / 1e3:7.2f} ms  {name[:100]}")
+    return total / calls / 1e3
+
+
+def train_profile(args, channels_last: bool, device) -> float:
+    grid, model = build(args.res, args.preset, channels_last, device)
+    config = TrainConfig(batch=args.train_batch, precision="bf16", compile=True)
+    trainer = Trainer(model, NoiseSchedule(), config, device)
+    x = random_grids(args.train_batch, grid.num_verts, device)
+    steps = iter(range(10_000))
+    return breakdown(lambda: trainer.step(x, next(steps)), device)
+
+
+def forward_profile(args, channels_last: bool, device) -> float:
+    grid, model = build(args.res, args.preset, channels_last, device)
+    model.eval()
+    run = torch.compile(model)
+    x = random_grids(args.batch, grid.num_verts, device)
+    t = torch.randint(0, 1000, (args.batch,), device=device)
+
+    def call():
+        with torch.no_grad(), torch.autocast(device.type, torch.bfloat16):
+            run(x, t)
+
+    return breakdown(call, device)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--res", type=int, default=64)
@@ -179,6 +254,8 @@ def main() -> None:
         "train compiled NDHWC": lambda: train_ms(args, "bf16", True, True, device),
         "train compiled 2Din": lambda: train_ms(args, "bf16", True, True, device, "2Din"),
         "train compiled 2Dout": lambda: train_ms(args, "bf16", True, True, device, "2Dout"),
+        "profile train compiled NCDHW": lambda: train_profile(args, False, device),
+        "profile fwd compiled NDHWC": lambda: forward_profile(args, True, device),
         "train eager NCDHW": lambda: train_ms(args, "bf16", False, False, device),
         "train fp32 eager NCDHW": lambda: train_ms(args, "fp32", False, False, device),
     }
