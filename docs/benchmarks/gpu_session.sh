@@ -38,6 +38,10 @@ probe() {
 probe_train() {
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only "train compiled"
 }
+tuned_train() {  # the compiled step with inductor's coordinate-descent tuning of its kernels
+  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
+      --only "train compiled NCDHW" --inductor coordinate_descent_tuning=True
+}
 profile() {  # where the GPU time of a compiled training step and forward goes
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only profile
 }

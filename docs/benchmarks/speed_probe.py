@@ -16,6 +16,7 @@ table. Run on the GPU machine by docs/benchmarks/gpu_session.sh (sections ``prob
 from __future__ import annotations
 
 import argparse
+import ast
 import time
 
 import torch
@@ -151,7 +152,7 @@ def train_ms(
 #: kernel-name fragments by kind, first match wins (cuDNN/CUTLASS names vary by card)
 KINDS = (
     ("attention", ("flash", "fmha", "attention")),
-    ("optimizer", ("adam", "multi_tensor", "foreach", "lerp", "norm_kernel")),
+    ("optimizer", ("adam", "multi_tensor", "foreach", "lerp")),
     ("conv wgrad", ("wgrad", "dgrad_engine", "bwd_filter", "wgrad_alg")),
     ("conv dgrad", ("dgrad", "bwd_data")),
     ("convolution", ("conv", "xmma", "implicit", "cudnn", "sm90", "sm80", "gemm", "cutlass")),
@@ -231,7 +232,19 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--device", default="cuda")
     parser.add_argument("--only", nargs="*", default=None, help="variant-name prefixes to run")
+    parser.add_argument(
+        "--inductor",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="torch._inductor.config settings for the compiled variants (Python literals)",
+    )
     args = parser.parse_args()
+    import torch._inductor.config
+
+    for setting in args.inductor:
+        key, value = setting.split("=", 1)
+        setattr(torch._inductor.config, key, ast.literal_eval(value))
     device = torch.device(args.device)
     torch.backends.cudnn.benchmark = device.type == "cuda"
     variants = {
@@ -276,6 +289,7 @@ def main() -> None:
     print(
         f"\n## probe: unet3d/{args.preset} R={args.res}, forward batch {args.batch}, "
         f"train batch {args.train_batch}, {device}"
+        + (f", inductor {' '.join(args.inductor)}" if args.inductor else "")
     )
     for name, ms, rate in rows:
         if rate is not None:
