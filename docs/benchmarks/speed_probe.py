@@ -20,6 +20,7 @@ import ast
 import time
 
 import torch
+import torch._inductor.config
 import torch.nn.functional as F
 
 from md_cli.bench.table import median_ms
@@ -239,9 +240,15 @@ def main() -> None:
         metavar="KEY=VALUE",
         help="torch._inductor.config settings for the compiled variants (Python literals)",
     )
+    parser.add_argument(
+        "--cudnn-limit",
+        type=int,
+        default=None,
+        help="torch.backends.cudnn.benchmark_limit: algorithms cuDNN times (0: all)",
+    )
     args = parser.parse_args()
-    import torch._inductor.config
-
+    if args.cudnn_limit is not None:
+        torch.backends.cudnn.benchmark_limit = args.cudnn_limit
     for setting in args.inductor:
         key, value = setting.split("=", 1)
         setattr(torch._inductor.config, key, ast.literal_eval(value))
@@ -290,6 +297,7 @@ def main() -> None:
         f"\n## probe: unet3d/{args.preset} R={args.res}, forward batch {args.batch}, "
         f"train batch {args.train_batch}, {device}"
         + (f", inductor {' '.join(args.inductor)}" if args.inductor else "")
+        + (f", cuDNN limit {args.cudnn_limit}" if args.cudnn_limit is not None else "")
     )
     for name, ms, rate in rows:
         if rate is not None:
