@@ -38,7 +38,10 @@ probe() {
 probe_train() {
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only "train compiled"
 }
-tuned_train() {  # the compiled step with inductor's coordinate-descent tuning of its kernels
+tuned_train() {  # the compiled step with every cuDNN algorithm timed, then with inductor's
+                 # coordinate-descent tuning of its own kernels
+  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
+      --only "train compiled NCDHW" --cudnn-limit 0
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
       --only "train compiled NCDHW" --inductor coordinate_descent_tuning=True
 }
