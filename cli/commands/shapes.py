@@ -14,6 +14,7 @@ from mdcore import registry
 from mdcore.atomic import atomic_write_text, ensure_folder
 from mdcore.errors import MdError
 from mdcore.geometry.procedural import make_instance, split_for
+from mdcore.records.manifest import json_object
 
 FORMATS = ("obj", "ply", "glb")
 
@@ -33,11 +34,8 @@ def _other_entries(params: Path) -> list[dict]:
         return []
     entries = []
     for number, line in enumerate(params.read_text(errors="replace").splitlines(), 1):
-        try:
-            entry = json.loads(line)
-        except (ValueError, RecursionError):  # as the manifest reader: nesting past the stack
-            entry = None
-        if not isinstance(entry, dict) or not isinstance(entry.get("file"), str):
+        entry = json_object(line)
+        if entry is None or not isinstance(entry.get("file"), str):
             raise MdError(
                 f"{params} line {number} is not a params.jsonl entry; move the file away or "
                 "give another --out"

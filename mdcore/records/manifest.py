@@ -68,6 +68,16 @@ def is_record_name(name: Any) -> bool:
     )
 
 
+def json_object(text: str) -> dict[str, Any] | None:
+    """``text`` parsed as JSON if it is an object, else None: not JSON, another value, or
+    nested past Python's stack (for which ``json`` raises RecursionError, not ValueError)."""
+    try:
+        value = json.loads(text)
+    except (ValueError, RecursionError):
+        return None
+    return value if isinstance(value, dict) else None
+
+
 def _is_entry(value: Any) -> bool:
     return (
         isinstance(value, dict)
@@ -182,10 +192,7 @@ class Manifest:
             for number, line in enumerate(f, 1):
                 if not line.strip():
                     continue
-                try:
-                    value = json.loads(line)
-                except (ValueError, RecursionError):
-                    value = None
+                value = json_object(line)
                 if _is_entry(value):
                     yield value
                 else:

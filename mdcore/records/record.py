@@ -14,7 +14,7 @@ from safetensors.torch import save
 
 from mdcore.atomic import atomic_write_bytes
 from mdcore.errors import MdError, one_line
-from mdcore.records.manifest import FileDigest
+from mdcore.records.manifest import FileDigest, json_object
 
 if TYPE_CHECKING:
     from mdcore.geometry.cleanup import CleanupConfig
@@ -179,11 +179,8 @@ def _read_metadata(path: Path, meta: dict[str, str]) -> dict[str, Any]:
             f"{path}: corrupt grid record: deform_scale {meta['deform_scale'][:40]!r} is not "
             "a number"
         ) from None
-    try:
-        extra = json.loads(meta.get("metadata", "{}"))
-    except (ValueError, RecursionError):
-        extra = None
-    if not isinstance(extra, dict):
+    extra = json_object(meta.get("metadata", "{}"))
+    if extra is None:
         raise RecordError(f"{path}: corrupt grid record: its metadata is not a JSON object")
     return {
         "grid": grid,
