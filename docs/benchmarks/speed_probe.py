@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import ast
 import time
+from collections.abc import Callable
 
 import torch
 import torch._inductor.config
@@ -115,9 +116,10 @@ def conv_ms(args, c_in: int, c_out: int, layout: str, device) -> tuple[float, fl
     return ms, flops / (ms * 1e-3) / 1e12
 
 
-def forward_ms(
+def forward_call(
     args, channels_last: bool, compiled: bool, device, bf16_weights=False, slices=None
-) -> float:
+) -> Callable[[], None]:
+    """One sampling forward of the U-Net (no autograd, bf16 autocast) at batch --batch."""
     grid, model = build(args.res, args.preset, channels_last, device)
     model.eval()
     if slices:
@@ -134,12 +136,20 @@ def forward_ms(
         with torch.no_grad(), torch.autocast(device.type, torch.bfloat16):
             run(x, t)
 
+    return call
+
+
+def forward_ms(
+    args, channels_last: bool, compiled: bool, device, bf16_weights=False, slices=None
+) -> float:
+    call = forward_call(args, channels_last, compiled, device, bf16_weights, slices)
     return median_ms(call, device, 3, args.repeats)
 
 
-def train_ms(
+def train_call(
     args, precision: str, channels_last: bool, compiled: bool, device, slices=None
-) -> float:
+) -> Callable[[], object]:
+    """One :class:`Trainer` step at batch --train-batch (each call the next step)."""
     grid, model = build(args.res, args.preset, channels_last, device)
     if slices:
         use_slices(model, slices)
@@ -147,7 +157,14 @@ def train_ms(
     trainer = Trainer(model, NoiseSchedule(), config, device)
     x = random_grids(args.train_batch, grid.num_verts, device)
     steps = iter(range(10_000))
-    return median_ms(lambda: trainer.step(x, next(steps)), device, 4, args.repeats)
+    return lambda: trainer.step(x, next(steps))
+
+
+def train_ms(
+    args, precision: str, channels_last: bool, compiled: bool, device, slices=None
+) -> float:
+    call = train_call(args, precision, channels_last, compiled, device, slices)
+    return median_ms(call, device, 4, args.repeats)
 
 
 #: kernel-name fragments by kind, first match wins (cuDNN/CUTLASS names vary by card)
@@ -201,29 +218,6 @@ def breakdown(call, device, calls: int = 3) -> float:
     return total / calls / 1e3
 
 
-def train_profile(args, channels_last: bool, device) -> float:
-    grid, model = build(args.res, args.preset, channels_last, device)
-    config = TrainConfig(batch=args.train_batch, precision="bf16", compile=True)
-    trainer = Trainer(model, NoiseSchedule(), config, device)
-    x = random_grids(args.train_batch, grid.num_verts, device)
-    steps = iter(range(10_000))
-    return breakdown(lambda: trainer.step(x, next(steps)), device)
-
-
-def forward_profile(args, channels_last: bool, device) -> float:
-    grid, model = build(args.res, args.preset, channels_last, device)
-    model.eval()
-    run = torch.compile(model)
-    x = random_grids(args.batch, grid.num_verts, device)
-    t = torch.randint(0, 1000, (args.batch,), device=device)
-
-    def call():
-        with torch.no_grad(), torch.autocast(device.type, torch.bfloat16):
-            run(x, t)
-
-    return breakdown(call, device)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--res", type=int, default=64)
@@ -274,8 +268,12 @@ def main() -> None:
         "train compiled NDHWC": lambda: train_ms(args, "bf16", True, True, device),
         "train compiled 2Din": lambda: train_ms(args, "bf16", True, True, device, "2Din"),
         "train compiled 2Dout": lambda: train_ms(args, "bf16", True, True, device, "2Dout"),
-        "profile train compiled NCDHW": lambda: train_profile(args, False, device),
-        "profile fwd compiled NDHWC": lambda: forward_profile(args, True, device),
+        "profile train compiled NCDHW": lambda: breakdown(
+            train_call(args, "bf16", False, True, device), device
+        ),
+        "profile fwd compiled NDHWC": lambda: breakdown(
+            forward_call(args, True, True, device), device
+        ),
         "train eager NCDHW": lambda: train_ms(args, "bf16", False, False, device),
         "train fp32 eager NCDHW": lambda: train_ms(args, "fp32", False, False, device),
     }
@@ -306,7 +304,7 @@ def main() -> None:
             extra = f"  ddim100 s/shape {ms * 100 / args.batch / 1e3:.2f}"
         else:
             extra = ""
-        print(f"{name:26s} {ms:9.1f} ms{extra}")
+        print(f"{name:30s} {ms:9.1f} ms{extra}")
 
 
 if __name__ == "__main__":
