@@ -17,7 +17,6 @@ Embedding it::
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import sys
 import time
@@ -28,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from mdcore import registry as mdcore_registry
 from mdcore.diffusion.generation import grids_to_meshes, sample_grids, seeded_noise
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.errors import MdError
@@ -57,16 +57,6 @@ def onnxruntime_errors() -> tuple[type[Exception], ...]:
     names = ("Fail", "InvalidArgument", "InvalidGraph", "InvalidProtobuf", "NoSuchFile")
     names += ("NotImplemented", "RuntimeException")
     return tuple(getattr(state, name) for name in names if hasattr(state, name))
-
-
-def _registry():
-    """A registry of the torch-free built-ins (grid, samplers) plus installed plugins; a
-    third-party plugin that needs torch is skipped with a warning."""
-    from md_plugins import TORCH_FREE_MODULES
-    from mdcore.registry import Registry
-
-    modules = [(name, importlib.import_module(name)) for name in TORCH_FREE_MODULES]
-    return Registry(plugins=modules, builtins=False).load()
 
 
 def read_model_json(onnx_path: Path) -> dict[str, Any]:
@@ -117,7 +107,7 @@ class OnnxModel:
 
         path = Path(path)
         meta = read_model_json(path)
-        registry = _registry()
+        registry = mdcore_registry.default()  # the built-ins register without torch
         grid_meta = meta["grid"]
         grid = registry.get("grid", grid_meta["name"])(resolution=int(grid_meta["resolution"]))
         options = ort.SessionOptions()

@@ -3,8 +3,9 @@
 A plugin's factory (what it hands to ``register`` in a ``md_register_*`` hook) and the object
 it returns meet these; docs/plugins.md points here. Nothing here imports torch.
 
-A factory may also carry two class attributes that ``auto`` choices read
-(:func:`mdcore.registry.pick`): ``supports(device) -> bool`` and ``priority: int``.
+A factory may also carry two attributes that ``auto`` choices read
+(:func:`mdcore.registry.pick`): ``supports(device) -> bool`` and ``priority: int``; a
+:class:`mdcore.registry.Deferred` factory carries them without importing its code.
 """
 
 from __future__ import annotations

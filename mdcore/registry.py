@@ -85,6 +85,36 @@ class Register(Generic[F]):
         self._registry._add(Entry(self.kind, name, factory, description, self.provider))
 
 
+class Deferred:
+    """A factory that imports its implementation on the first call, so that registering it
+    imports nothing heavy (torch, warp): ``md --help`` and ``md plugins`` stay fast.
+
+    ``Deferred("pkg.module:Name", priority=10)`` calls ``pkg.module.Name`` with the arguments
+    it is given. Keyword arguments become attributes: the ones md reads before it builds
+    anything (``priority``, ``supports``, ``config_class``) belong here.
+
+    :param target: ``"module:attribute"``, the factory to import.
+    """
+
+    def __init__(self, target: str, **attributes: Any) -> None:
+        module, sep, name = target.partition(":")
+        if not (sep and module and name):
+            raise PluginError(f"deferred factory {target!r}: write it as 'module:attribute'")
+        self.target = target
+        self.__dict__.update(attributes)
+
+    def load(self) -> Callable[..., Any]:
+        """The factory itself, imported."""
+        module, _, name = self.target.partition(":")
+        return getattr(importlib.import_module(module), name)
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        return self.load()(*args, **kwargs)
+
+    def __repr__(self) -> str:
+        return f"Deferred({self.target!r})"
+
+
 def builtin_modules() -> list[str]:
     """The built-in plugin modules, in load order, from the ``meshdiffusion.builtins`` entry
     points (each names a sequence of module names)."""

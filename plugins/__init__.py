@@ -1,7 +1,9 @@
 """The built-in implementations, each module registered through the public hooks.
 
 One subpackage per component kind; the registry finds :data:`BUILTIN_MODULES` through this
-distribution's ``meshdiffusion.builtins`` entry point.
+distribution's ``meshdiffusion.builtins`` entry point. Every one of them imports without torch:
+the components that need it register a :class:`mdcore.registry.Deferred` factory, which
+imports their code (``*_network``, ``*_extractor``, ``*_rasterizer``) when first called.
 """
 
 #: modules the registry loads before any third-party entry point, in this order
@@ -20,13 +22,4 @@ BUILTIN_MODULES: tuple[str, ...] = (
     "md_plugins.samplers.euler_maruyama",
     "md_plugins.denoisers.unet3d",
     "md_plugins.denoisers.gnn",
-)
-
-#: the built-in modules that import without torch, all the torch-free runtime
-#: (``md_exporters.runtime``) loads: the grid and the samplers
-TORCH_FREE_MODULES: tuple[str, ...] = (
-    "md_plugins.grids.bcc",
-    "md_plugins.samplers.ddpm",
-    "md_plugins.samplers.ddim",
-    "md_plugins.samplers.euler_maruyama",
 )

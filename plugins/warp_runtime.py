@@ -34,14 +34,16 @@ def import_warp(feature: str):
 
 
 def warp_supports(device) -> bool:
-    """Whether warp imports and can launch kernels on the torch ``device``."""
+    """Whether warp imports and can launch kernels on ``device`` (a torch device or its name,
+    read by name so that asking needs no torch)."""
     try:
         wp = import_warp("warp")
     except Exception:  # warp missing or broken: the torch components serve instead
         return False
-    if device.type == "cpu":
+    kind = str(device).partition(":")[0]
+    if kind == "cpu":
         return True
-    return device.type == "cuda" and wp.is_cuda_available()
+    return kind == "cuda" and wp.is_cuda_available()
 
 
 class _without_driver_notice:

@@ -22,7 +22,8 @@ from mdcore import registry
 from mdcore.diffusion.denoiser import PRECISIONS
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.errors import MdError
-from mdcore.train.loop import TrainConfig, Trainer
+from mdcore.train.config import TrainConfig
+from mdcore.train.loop import Trainer
 
 #: dense peak TFLOP/s by a fragment of ``torch.cuda.get_device_name()``, first match wins
 #: (NVIDIA datasheets; SXM parts unless named)

@@ -23,8 +23,7 @@ from md_cli.options import (
     run_or_bundled,
 )
 from mdcore.errors import MdError
-from mdcore.fit.config import PRESETS
-from mdcore.fit.one_view import ORBIT_VIEWS
+from mdcore.fit.config import ORBIT_ELEVATION_DEG, ORBIT_VIEWS, PRESETS
 
 #: the longest side of a tile of complete.png, in pixels
 TILE = 256
@@ -43,7 +42,8 @@ TILE = 256
     "--view",
     "view_index",
     type=click.IntRange(0, ORBIT_VIEWS - 1),
-    help=f"With --mesh: view K of {ORBIT_VIEWS} around the shape, 20 degrees up, 0 from +z "
+    help=f"With --mesh: view K of {ORBIT_VIEWS} around the shape, {ORBIT_ELEVATION_DEG:g} degrees "
+    "up, 0 from +z "
     "[default: 0].",
 )
 @click.option(

@@ -11,9 +11,7 @@ from tqdm import tqdm
 
 from md_cli.options import COMPILE_NOTE, component_option, device_option
 from mdcore.diffusion.denoiser import PRECISIONS
-from mdcore.train import distributed
-from mdcore.train.data import GridDataset
-from mdcore.train.loop import TrainConfig, open_run
+from mdcore.train.config import TrainConfig
 
 DEFAULTS = TrainConfig()
 
@@ -101,6 +99,10 @@ def command(data, out, denoiser, preset, resume, device, tensorboard, **options)
       md train chair-grids --out chair-run --resume --steps 100000
       torchrun --nproc_per_node=4 -m md_cli train chair-grids --out run --batch 64
     """
+    from mdcore.train import distributed
+    from mdcore.train.data import GridDataset
+    from mdcore.train.loop import open_run
+
     options = {key: value for key, value in options.items() if value is not None}
     info = distributed.from_env()
     dataset = GridDataset.load(data)

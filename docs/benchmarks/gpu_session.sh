@@ -45,6 +45,13 @@ tuned_train() {  # the compiled step with every cuDNN algorithm timed, then with
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
       --only "train compiled NCDHW" --inductor coordinate_descent_tuning=True
 }
+layout_train() {  # the compiled step as md trains it, then with inductor's channels-last layout
+                  # forced (its heuristic declines it for a decoder whose convs halve channels)
+  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
+      --only "train compiled NCDHW"
+  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
+      --only "train compiled NCDHW" --inductor force_layout_optimization=True
+}
 profile() {  # where the GPU time of a compiled training step and forward goes
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only profile
 }

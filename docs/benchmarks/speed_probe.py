@@ -28,7 +28,8 @@ from md_cli.bench.table import median_ms
 from md_cli.bench.train import random_grids
 from mdcore import registry
 from mdcore.diffusion.schedule import NoiseSchedule
-from mdcore.train.loop import TrainConfig, Trainer
+from mdcore.train.config import TrainConfig
+from mdcore.train.loop import Trainer
 
 CL = torch.channels_last_3d
 

@@ -8,6 +8,10 @@ from dataclasses import asdict, dataclass, fields, replace
 from mdcore.errors import MdError
 from mdcore.geometry.tetgrid import DEFAULT_DEFORM_SCALE
 
+#: the views ``md complete --mesh FILE --view K`` takes: K of this many around the shape
+ORBIT_VIEWS = 8
+ORBIT_ELEVATION_DEG = 20.0
+
 #: the grid resolution at which ``FitConfig.w_normal`` applies unscaled
 NORMAL_RESOLUTION = 64
 

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from mdcore.errors import MdError
-from mdcore.fit.config import FitConfig
+from mdcore.fit.config import ORBIT_ELEVATION_DEG, ORBIT_VIEWS, FitConfig
 from mdcore.fit.fitter import FitResult, Target, Views, make_fitter
 from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.tetgrid import TetGrid
@@ -35,10 +35,6 @@ SHELL_STEPS = 2.0
 
 #: world units per step of a PNG depth image unless camera.json says otherwise
 DEPTH_UNIT = 0.001
-
-#: the views ``md complete --mesh FILE --view K`` takes: K of this many around the shape
-ORBIT_VIEWS = 8
-ORBIT_ELEVATION_DEG = 20.0
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,8 @@
 """Marching tetrahedra in numpy, for the torch-free runtime.
 
 The same algorithm on the same tables as the torch extractor
-(:mod:`md_plugins.extractors.marching_tets`), so it gives the same mesh in the same order:
-vertices by crossing edge (sorted), faces by tet, then by the case's triangle slot. Not
+(:mod:`md_plugins.extractors.marching_tets_extractor`), so it gives the same mesh in the same
+order: vertices by crossing edge (sorted), faces by tet, then by the case's triangle slot. Not
 differentiable: the runtime only samples.
 """
 

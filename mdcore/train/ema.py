@@ -8,9 +8,8 @@ import torch
 from torch import nn
 
 from mdcore.errors import MdError
+from mdcore.train.config import DEFAULT_DECAY
 from mdcore.train.strict import first_mismatch
-
-DEFAULT_DECAY = 0.9999
 
 
 class EMA:

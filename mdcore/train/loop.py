@@ -29,9 +29,8 @@ import torch
 from torch import nn
 
 import mdcore
-from mdcore.diffusion.denoiser import check_precision
 from mdcore.diffusion.schedule import NoiseSchedule
-from mdcore.errors import MdError, reject_unknown
+from mdcore.errors import MdError
 from mdcore.train import distributed
 from mdcore.train.checkpoint import (
     CONFIG,
@@ -42,9 +41,10 @@ from mdcore.train.checkpoint import (
     save_checkpoint,
     write_config,
 )
+from mdcore.train.config import TrainConfig
 from mdcore.train.data import BatchOrder, GridDataset
 from mdcore.train.distributed import DistInfo
-from mdcore.train.ema import DEFAULT_DECAY, EMA
+from mdcore.train.ema import EMA
 from mdcore.train.logs import LogRow, MetricsLog, summary_writer_class
 
 #: streams of :func:`derived_seed`, so that no two uses of one seed draw the same numbers
@@ -55,66 +55,6 @@ def derived_seed(seed: int, *parts: int) -> int:
     """A 63-bit seed mixed from ``seed`` and ``parts`` (nearby inputs give unrelated seeds)."""
     state = np.random.SeedSequence([seed, *parts]).generate_state(1, np.uint64)[0]
     return int(state >> np.uint64(1))
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """How to train; stored in the run's config.json.
-
-    :ivar steps: optimisation steps of the whole run (a resumed run continues to it).
-    :ivar batch: global batch, over all processes of a torchrun launch.
-    :ivar lr: Adam learning rate after the warm-up.
-    :ivar warmup: steps of the linear learning-rate warm-up from lr / warmup to lr.
-    :ivar grad_clip: the gradients' global norm is clipped to this.
-    :ivar ema_decay: long-run decay of the weight average.
-    :ivar precision: ``fp32``, or ``bf16`` autocast for the network (loss and weights stay
-        float32).
-    :ivar compile: run the network through ``torch.compile``.
-    :ivar checkpoint_every: steps between checkpoints (the last step always writes one).
-    :ivar log_every: steps per metrics.csv row.
-    :ivar seed: seeds the initial weights, the data order and every draw.
-    :ivar shift: half-width of the global offset shift (augmentation): every sample's
-        offsets (dx, dy, dz) get one vector drawn uniform in [-shift, shift]^3, in offset
-        units. MeshDiffusion's released training shifts the offsets of the occupied cells by
-        one uniform vector in [-0.005, 0.005]^3 per sample; 0.005 is that.
-    """
-
-    steps: int = 200_000
-    batch: int = 16
-    lr: float = 2e-4
-    warmup: int = 1000
-    grad_clip: float = 1.0
-    ema_decay: float = DEFAULT_DECAY
-    precision: str = "fp32"
-    compile: bool = False
-    checkpoint_every: int = 1000
-    log_every: int = 10
-    seed: int = 0
-    shift: float = 0.005
-
-    def __post_init__(self) -> None:
-        at_least = {"steps": 1, "batch": 1, "warmup": 0, "checkpoint_every": 1, "log_every": 1}
-        for name, low in at_least.items():
-            if getattr(self, name) < low:
-                raise MdError(f"{name} must be at least {low}, got {getattr(self, name)}")
-        if self.seed < 0:
-            raise MdError(f"seed must be 0 or more, got {self.seed}")
-        if not self.lr > 0 or not self.grad_clip > 0 or not self.shift >= 0:
-            raise MdError(
-                f"lr and grad_clip must be positive and shift 0 or more; got lr={self.lr}, "
-                f"grad_clip={self.grad_clip}, shift={self.shift}"
-            )
-        if not 0 <= self.ema_decay < 1:
-            raise MdError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
-        check_precision(self.precision)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: Mapping[str, Any]) -> TrainConfig:
-        reject_unknown(values, {f.name for f in dataclasses.fields(cls)}, "training option(s)")
-        return cls(**values)
 
 
 def eps_loss(predicted: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:

@@ -1,33 +1,15 @@
-"""The DDPM U-Net in 3D, run on the grid's cubic lattice.
-
-``x`` [B, V, 4] is scattered into the R^3 lattice (zeros at cells that hold no vertex) and a
-fifth channel marks the real sites, so the convolutions can tell a zero value from a hole.
-The volume then goes through the DDPM layout: per level ``num_res_blocks`` residual blocks
-(self-attention after each at the sizes in ``attn_resolutions``), a strided-conv downsample
-between levels, a middle of res-attention-res, and a mirrored decoder of
-``num_res_blocks + 1`` blocks per level, each fed the matching encoder activation. The output
-volume is read back at the sites, [B, V, 4].
-
-Any even R works: the lattice is zero-padded at its far end up to a multiple of
-``2 ** (levels - 1)`` (``levels = len(channel_mult)``), so every downsample halves it exactly,
-and the output is cropped back to R^3 before the gather. Padding cells look like holes
-(mask 0), as the cells between BCC sites do.
-"""
+"""The ``unet3d`` denoiser plugin: the U-Net's config with its presets, and its
+registration. The network itself (:mod:`md_plugins.denoisers.unet3d_network`, which needs
+torch) is imported when a model is first built."""
 
 from __future__ import annotations
 
 import dataclasses
 
-import torch
-import torch.nn.functional as F
-from torch import nn
-
-from md_plugins.denoisers.layers import GRID_CHANNELS, TimestepEmbedding, check_inputs, zero_init
 from mdcore.diffusion.denoiser import DenoiserConfig
 from mdcore.errors import MdError
-from mdcore.geometry.lattice import flat_index, from_lattice, site_mask, to_lattice
-from mdcore.geometry.tetgrid import TetGrid
 from mdcore.hookspecs import hookimpl
+from mdcore.registry import Deferred
 
 NAME = "unet3d"
 
@@ -101,227 +83,13 @@ class UNet3DConfig(DenoiserConfig):
         return -(-resolution // step) * step
 
 
-class ResBlock(nn.Module):
-    """GroupNorm-SiLU-conv twice, the time embedding added in between, plus a skip path."""
-
-    def __init__(self, c_in: int, c_out: int, emb_dim: int, cfg: UNet3DConfig) -> None:
-        super().__init__()
-        self.norm1 = nn.GroupNorm(cfg.groups, c_in)
-        self.conv1 = nn.Conv3d(c_in, c_out, 3, padding=1)
-        self.emb = nn.Linear(emb_dim, c_out)
-        self.norm2 = nn.GroupNorm(cfg.groups, c_out)
-        self.dropout = nn.Dropout(cfg.dropout)
-        self.conv2 = nn.Conv3d(c_out, c_out, 3, padding=1)
-        self.skip = nn.Identity() if c_in == c_out else nn.Conv3d(c_in, c_out, 1)
-
-    def forward(self, h: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
-        """:param h: [B, C_in, D, D, D]. :param emb: [B, E]. :returns: [B, C_out, D, D, D]."""
-        y = self.conv1(F.silu(self.norm1(h)))
-        y = y + self.emb(F.silu(emb))[:, :, None, None, None]
-        y = self.conv2(self.dropout(F.silu(self.norm2(y))))
-        return self.skip(h) + y
-
-
-class SelfAttention(nn.Module):
-    """Multi-head self-attention over all cells of a volume, with a residual connection."""
-
-    def __init__(self, channels: int, cfg: UNet3DConfig) -> None:
-        super().__init__()
-        if channels % cfg.num_heads:
-            raise MdError(
-                f"num_heads={cfg.num_heads} must divide the {channels} channels where "
-                f"attention runs; change num_heads or attn_resolutions"
-            )
-        self.heads = cfg.num_heads
-        self.norm = nn.GroupNorm(cfg.groups, channels)
-        self.qkv = nn.Conv3d(channels, 3 * channels, 1)
-        self.proj = nn.Conv3d(channels, channels, 1)
-
-    def forward(self, h: torch.Tensor) -> torch.Tensor:
-        """:param h: [B, C, D, D, D]. :returns: the same shape."""
-        b, c = h.shape[:2]
-        qkv = self.qkv(self.norm(h)).reshape(b, 3, self.heads, c // self.heads, -1)
-        q, k, v = qkv.transpose(-1, -2).unbind(1)  # each [B, heads, N, C / heads]
-        y = F.scaled_dot_product_attention(q, k, v)
-        return h + self.proj(y.transpose(-1, -2).reshape(h.shape))
-
-
-class Stage(nn.Module):
-    """A residual block, then self-attention where the level asks for it."""
-
-    def __init__(
-        self, c_in: int, c_out: int, emb_dim: int, attend: bool, cfg: UNet3DConfig
-    ) -> None:
-        super().__init__()
-        self.res = ResBlock(c_in, c_out, emb_dim, cfg)
-        self.attn = SelfAttention(c_out, cfg) if attend else nn.Identity()
-
-    def forward(self, h: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
-        return self.attn(self.res(h, emb))
-
-
-class Downsample(nn.Module):
-    def __init__(self, channels: int) -> None:
-        super().__init__()
-        self.conv = nn.Conv3d(channels, channels, 3, stride=2, padding=1)
-
-    def forward(self, h: torch.Tensor) -> torch.Tensor:
-        return self.conv(h)
-
-
-class Upsample(nn.Module):
-    def __init__(self, channels: int) -> None:
-        super().__init__()
-        self.conv = nn.Conv3d(channels, channels, 3, padding=1)
-
-    def forward(self, h: torch.Tensor) -> torch.Tensor:
-        return self.conv(F.interpolate(h, scale_factor=2.0, mode="nearest"))
-
-
-class Level(nn.Module):
-    """The stages of one resolution, then the resample to the next (``None`` at the end)."""
-
-    def __init__(self, stages: list[Stage], resample: nn.Module | None) -> None:
-        super().__init__()
-        self.stages = nn.ModuleList(stages)
-        self.resample = resample
-
-
-class UNet3D(nn.Module):
-    """The lattice U-Net denoiser: ``UNet3D(grid, config)``, ``forward(x [B,V,4], t [B])``.
-
-    :param grid: the grid the network denoises; R fixes the lattice and attention placement.
-    :param config: a :class:`UNet3DConfig`; ``None`` means the ``small`` preset.
-    """
-
-    #: ``auto`` ranks the U-Net (the paper's network) above the graph net
-    priority = 20
-    config_class = UNet3DConfig
-    #: device types whose lattice runs channels-last (NDHWC) with the weights as they are:
-    #: oneDNN's 3-D convolutions are fastest so (1.5x per call for ``compact`` at R=32 on a
-    #: 2-core CPU); cuDNN's were not (paper preset, R=64, H200: eager sampling 20% and
-    #: training 7-10% slower than NCDHW; docs/benchmarks.md). Weights made channels-last
-    #: (``model.to(memory_format=torch.channels_last_3d)``, as sampling on CUDA does) take
-    #: the lattice channels-last on any device. The [B, V, 4] interface is alike either way.
-    channels_last: frozenset[str] = frozenset({"cpu"})
-
-    def __init__(self, grid: TetGrid, config: UNet3DConfig | None = None) -> None:
-        super().__init__()
-        cfg = UNet3DConfig.resolve(config)
-        self.grid = grid
-        self.config = cfg
-        padded = cfg.padded_resolution(grid.resolution)
-        self.pad = padded - grid.resolution
-        sizes = [padded // 2**i for i in range(len(cfg.channel_mult))]
-        attend = [size in cfg.attn_resolutions for size in sizes]
-        emb_dim = 4 * cfg.width
-        # on the default device, so that `with torch.device(...)` builds the whole network there
-        device = torch.get_default_device()
-        mask = site_mask(grid, device).to(torch.float32)[None, None]
-        self.register_buffer("mask", mask, persistent=False)  # [1, 1, R, R, R]
-        # kept, not looked up per call: a compiled forward guards on what it reads
-        self.register_buffer("sites", flat_index(grid, device), persistent=False)  # [V]
-        self.embed_time = TimestepEmbedding(cfg.width, emb_dim)
-        self.conv_in = nn.Conv3d(GRID_CHANNELS + 1, cfg.width, 3, padding=1)
-        self.encoder, skips = _encoder(cfg, emb_dim, attend)
-        top = cfg.level_channels()[-1]
-        self.middle = nn.ModuleList(
-            [Stage(top, top, emb_dim, True, cfg), Stage(top, top, emb_dim, False, cfg)]
-        )
-        self.decoder = _decoder(cfg, emb_dim, attend, skips)
-        self.out = nn.Sequential(
-            nn.GroupNorm(cfg.groups, cfg.width),
-            nn.SiLU(),
-            zero_init(nn.Conv3d(cfg.width, GRID_CHANNELS, 3, padding=1)),
-        )
-
-    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """:param x: [B, V, 4] noisy grids. :param t: [B] int64. :returns: eps [B, V, 4]."""
-        check_inputs(self.grid, x, t)
-        emb = self.embed_time(t)
-        skips = self._encode(self._lattice_input(x), emb)
-        h = skips[-1]
-        for stage in self.middle:
-            h = stage(h, emb)
-        h = self.out(self._decode(h, skips, emb))
-        r = self.grid.resolution
-        return from_lattice(self.grid, h[:, :, :r, :r, :r], self.sites)
-
-    def _lattice_input(self, x: torch.Tensor) -> torch.Tensor:
-        """[B, 5, P, P, P]: the values at their sites, zeros elsewhere, and the site mask."""
-        mask = self.mask.expand(x.shape[0], -1, -1, -1, -1)
-        values = to_lattice(self.grid, x, self.sites)
-        lattice = F.pad(torch.cat([values, mask], dim=1), (0, self.pad) * 3)
-        weights_last = self.conv_in.weight.is_contiguous(memory_format=torch.channels_last_3d)
-        if weights_last or lattice.device.type in self.channels_last:
-            return lattice.contiguous(memory_format=torch.channels_last_3d)
-        return lattice
-
-    def _encode(self, h: torch.Tensor, emb: torch.Tensor) -> list[torch.Tensor]:
-        """Every encoder activation the decoder reads, finest first; the last is the coarsest."""
-        skips = [self.conv_in(h)]
-        for level in self.encoder:
-            for stage in level.stages:
-                skips.append(stage(skips[-1], emb))
-            if level.resample is not None:
-                skips.append(level.resample(skips[-1]))
-        return skips
-
-    def _decode(
-        self, h: torch.Tensor, skips: list[torch.Tensor], emb: torch.Tensor
-    ) -> torch.Tensor:
-        """Consumes ``skips`` coarsest first; returns [B, width, P, P, P]."""
-        for level in self.decoder:
-            for stage in level.stages:
-                h = stage(torch.cat([h, skips.pop()], dim=1), emb)
-            if level.resample is not None:
-                h = level.resample(h)
-        return h
-
-
-def _encoder(
-    cfg: UNet3DConfig, emb_dim: int, attend: list[bool]
-) -> tuple[nn.ModuleList, list[int]]:
-    """The encoder levels and the channels of each activation they hand the decoder."""
-    channels = cfg.level_channels()
-    skips = [cfg.width]
-    levels = []
-    c = cfg.width
-    for i, c_out in enumerate(channels):
-        stages = []
-        for _ in range(cfg.num_res_blocks):
-            stages.append(Stage(c, c_out, emb_dim, attend[i], cfg))
-            c = c_out
-            skips.append(c)
-        last = i == len(channels) - 1
-        levels.append(Level(stages, None if last else Downsample(c)))
-        if not last:
-            skips.append(c)
-    return nn.ModuleList(levels), skips
-
-
-def _decoder(
-    cfg: UNet3DConfig, emb_dim: int, attend: list[bool], skips: list[int]
-) -> nn.ModuleList:
-    """The decoder levels, coarsest first, each stage fed one encoder activation."""
-    channels = cfg.level_channels()
-    skips = list(skips)
-    levels = []
-    c = channels[-1]
-    for i in reversed(range(len(channels))):
-        stages = []
-        for _ in range(cfg.num_res_blocks + 1):
-            stages.append(Stage(c + skips.pop(), channels[i], emb_dim, attend[i], cfg))
-            c = channels[i]
-        levels.append(Level(stages, Upsample(c) if i > 0 else None))
-    return nn.ModuleList(levels)
-
-
 @hookimpl
 def md_register_denoisers(register) -> None:
     presets = ", ".join(UNet3DConfig.PRESETS)
     register(
         NAME,
-        UNet3D,
+        Deferred(
+            "md_plugins.denoisers.unet3d_network:UNet3D", priority=20, config_class=UNet3DConfig
+        ),
         description=f"DDPM U-Net in 3D on the grid's cubic lattice (presets: {presets})",
     )

@@ -43,11 +43,13 @@ def _verbs(group: click.Group, prefix: str = ""):
             yield f"{prefix}{name}", command
 
 
-def test_md_help_waits_for_no_mesh_or_science_library():
-    """Verbs import trimesh and scipy (and md bench its timers) when they run: md --help
-    took 5.5 s with them, 3.6 without, of which torch, imported by the plugins, is most."""
-    start_up = "from md_cli.main import build_cli; build_cli()"
-    assert modules_after(start_up, ("trimesh", "scipy", "md_cli.bench.train")) == []
+def test_md_help_waits_for_no_torch_mesh_or_science_library():
+    """Verbs import torch, trimesh and scipy (and md bench its timers) when they run, and the
+    built-in plugins register deferred factories: md --help took 5.5 s with all of them
+    imported, 3.6 s with torch alone, 0.44 s now."""
+    start_up = "from md_cli.main import build_cli; build_cli(); import mdcore; mdcore.describe()"
+    heavy = ("torch", "trimesh", "scipy", "warp", "onnxruntime", "md_cli.bench.train")
+    assert modules_after(start_up, heavy) == []
 
 
 def test_every_md_bench_verb_is_listed_and_runs_from_its_module():

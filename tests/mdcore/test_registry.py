@@ -3,12 +3,20 @@
 from __future__ import annotations
 
 import json
+import sys
 
 import pytest
 
 import mdcore
 from mdcore import hookimpl
-from mdcore.registry import KINDS, PluginError, PluginLoadWarning, Registry, UnknownComponentError
+from mdcore.registry import (
+    KINDS,
+    Deferred,
+    PluginError,
+    PluginLoadWarning,
+    Registry,
+    UnknownComponentError,
+)
 from tests.conftest import run_md, write_distribution
 
 
@@ -155,3 +163,48 @@ def test_md_plugins_json_has_every_kind():
         for entry in entries:
             assert set(entry) == {"name", "provider", "description"}
     assert {"name": "bcc"}.items() <= payload["grid"][0].items()
+
+
+# deferred factories ------------------------------------------------------------------------
+
+
+def test_deferred_factory_imports_its_module_on_the_first_call_only(tmp_path, monkeypatch):
+    (tmp_path / "md_heavy_for_test.py").write_text(
+        "CALLS = []\ndef build(*args, **kwargs):\n    CALLS.append((args, kwargs))\n    return 7\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    factory = Deferred("md_heavy_for_test:build", priority=5, supports=lambda device: False)
+    assert "md_heavy_for_test" not in sys.modules
+    assert (factory.priority, factory.supports("cpu")) == (5, False)
+    assert factory(1, size=2) == 7
+    assert sys.modules["md_heavy_for_test"].CALLS == [((1,), {"size": 2})]
+    monkeypatch.delitem(sys.modules, "md_heavy_for_test")
+
+
+@pytest.mark.parametrize("target", ["no_colon", ":name", "module:", "module"])
+def test_deferred_factory_target_must_be_module_colon_name(target):
+    with pytest.raises(PluginError, match=f"deferred factory {target!r}: write it as"):
+        Deferred(target)
+
+
+def test_pick_reads_deferred_attributes_without_importing():
+    class Ranked:
+        @hookimpl
+        def md_register_extractors(self, register):
+            register("low", Deferred("nowhere_low:make", priority=1))
+            register("high", Deferred("nowhere_high:make", priority=9))
+            register("absent", Deferred("nowhere:make", priority=99, supports=lambda d: False))
+
+    assert bare(("ranked", Ranked())).pick("extractor", "auto", "cpu") == "high"
+
+
+def test_every_builtin_deferred_factory_loads():
+    deferred = [
+        entry
+        for entries in Registry(entry_points=False).describe().values()
+        for entry in entries
+        if isinstance(entry.factory, Deferred)
+    ]
+    assert {e.name for e in deferred} >= {"unet3d", "gnn", "marching-tets", "torch", "warp"}
+    for entry in deferred:
+        assert callable(entry.factory.load()), entry.name

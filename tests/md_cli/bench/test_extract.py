@@ -9,7 +9,7 @@ from click.testing import CliRunner
 
 from md_cli.bench import extract as bench_extract
 from md_cli.main import build_cli
-from md_plugins.extractors import marching_tets_warp
+from md_plugins.extractors import marching_tets_warp_extractor
 from md_plugins.grids.bcc import build
 from mdcore.errors import MdError
 from mdcore.geometry.classic_marching_tets import ClassicMarchingTets
@@ -78,7 +78,7 @@ def test_unavailable_backend_is_a_skipped_row(cli, monkeypatch):
     def no_warp():
         raise MdError("marching-tets-warp needs warp-lang (No module named 'warp')")
 
-    monkeypatch.setattr(marching_tets_warp, "_import_warp", no_warp)
+    monkeypatch.setattr(marching_tets_warp_extractor, "_import_warp", no_warp)
     result = run(cli, "--res", "8", "--backend", "marching-tets-warp", "--repeats", "1")
     assert result.exit_code == 0, result.output
     last = result.stdout.strip().splitlines()[-1]
@@ -107,7 +107,7 @@ def test_classic_baseline_gives_the_same_mesh():
         2, grid.num_verts, 3, generator=g
     )
     classic = ClassicMarchingTets(torch.device("cpu")).extract(grid, sdf, positions)
-    from md_plugins.extractors.marching_tets import MarchingTets
+    from md_plugins.extractors.marching_tets_extractor import MarchingTets
 
     tables = MarchingTets().extract(grid, sdf, positions)
     for baseline, mesh in zip(classic, tables, strict=True):

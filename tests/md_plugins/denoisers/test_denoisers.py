@@ -14,9 +14,12 @@ import torch
 from scipy.sparse.csgraph import shortest_path
 from torch import nn
 
+import mdcore
 from md_plugins.denoisers import gnn, unet3d
-from md_plugins.denoisers.gnn import GNN, GNNConfig
-from md_plugins.denoisers.unet3d import UNet3D, UNet3DConfig
+from md_plugins.denoisers.gnn import GNNConfig
+from md_plugins.denoisers.gnn_network import GNN
+from md_plugins.denoisers.unet3d import UNet3DConfig
+from md_plugins.denoisers.unet3d_network import UNet3D
 from md_plugins.grids.bcc import bcc_grid
 from mdcore.diffusion.denoiser import Denoiser, DenoiserFactory
 from mdcore.errors import MdError
@@ -24,12 +27,14 @@ from mdcore.geometry.lattice import site_mask
 
 DENOISERS = [UNet3D, GNN]
 CONFIGS = [UNet3DConfig, GNNConfig]
+CONFIG_OF = dict(zip(DENOISERS, CONFIGS, strict=True))
+NAME_OF = {UNet3D: "unet3d", GNN: "gnn"}
 
 
 def tiny(cls, grid, **overrides) -> nn.Module:
     """The ``tiny`` preset in eval mode, its output layer re-drawn so outputs are not zero."""
     torch.manual_seed(0)
-    model = cls(grid, cls.config_class.preset("tiny", **overrides)).eval()
+    model = cls(grid, CONFIG_OF[cls].preset("tiny", **overrides)).eval()
     randomise_output(model)
     return model
 
@@ -73,7 +78,7 @@ def central_vertex(grid) -> int:
 def test_maps_grid_values_to_grid_values(cls, r):
     grid = bcc_grid(r)
     torch.manual_seed(0)
-    fresh = cls(grid, cls.config_class.preset("tiny")).eval()
+    fresh = cls(grid, CONFIG_OF[cls].preset("tiny")).eval()
     x = torch.randn(2, grid.num_verts, 4)
     t = torch.tensor([0, 999])
     with torch.no_grad():
@@ -204,15 +209,18 @@ def test_output_depends_on_the_timestep_and_samples_stay_apart(cls):
 @pytest.mark.parametrize("cls", DENOISERS)
 def test_factory_follows_the_contract(cls):
     grid = bcc_grid(16)
-    assert isinstance(cls, DenoiserFactory)
+    factory = mdcore.get("denoiser", NAME_OF[cls])
+    assert isinstance(factory, DenoiserFactory)
+    assert factory.config_class is CONFIG_OF[cls]
     with torch.device("meta"):
-        model = cls(grid, None)
+        model = factory(grid, None)
+    assert type(model) is cls
     assert isinstance(model, Denoiser)
     assert {b.device.type for b in model.buffers()} == {"meta"}  # built where asked
-    assert model.config == cls.config_class.preset("small")
-    other = next(c for c in CONFIGS if c is not cls.config_class)
-    with pytest.raises(MdError, match=f"expected a {cls.config_class.__name__}"):
-        cls(grid, other())
+    assert model.config == CONFIG_OF[cls].preset("small")
+    other = next(c for c in CONFIGS if c is not CONFIG_OF[cls])
+    with pytest.raises(MdError, match=f"expected a {CONFIG_OF[cls].__name__}"):
+        factory(grid, other())
 
 
 def test_the_unet_computes_the_same_in_either_lattice_layout():
@@ -265,14 +273,17 @@ def test_checkpoints_hold_weights_only(cls):
     assert len(list(model.buffers())) > 0
 
 
-@pytest.mark.parametrize(("module", "name", "cls"), [(unet3d, "unet3d", UNet3D), (gnn, "gnn", GNN)])
-def test_hook_registers_the_class_as_factory(module, name, cls):
+@pytest.mark.parametrize(("module", "cls"), [(unet3d, UNet3D), (gnn, GNN)])
+def test_hook_registers_a_factory_that_builds_the_class(module, cls):
     calls = []
     module.md_register_denoisers(
         register=lambda n, factory, *, description="": calls.append((n, factory, description))
     )
-    assert [(n, f) for n, f, _ in calls] == [(name, cls)]
-    assert "tiny" in calls[0][2]
+    [(name, factory, description)] = calls
+    assert name == NAME_OF[cls]
+    assert factory.load() is cls
+    assert factory.config_class is CONFIG_OF[cls]
+    assert "tiny" in description
 
 
 def test_paper_unet_has_the_papers_size():

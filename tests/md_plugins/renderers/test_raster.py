@@ -7,13 +7,13 @@ import pytest
 import torch
 import trimesh
 
-from md_plugins.renderers.torch_raster import (
+from md_plugins.renderers.torch_rasterizer import (
     TorchRasterConfig,
     TorchRasterizer,
     _chunks,
     _instances,
 )
-from md_plugins.renderers.warp_raster import WarpRasterizer
+from md_plugins.renderers.warp_rasterizer import WarpRasterizer
 from mdcore.geometry.mesh import Mesh
 from mdcore.registry import Registry
 from mdcore.render.cameras import look_at, random_cameras

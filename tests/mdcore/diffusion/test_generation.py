@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from md_plugins.extractors.marching_tets import MarchingTets
+from md_plugins.extractors.marching_tets_extractor import MarchingTets
 from md_plugins.grids.bcc import build
 from md_plugins.samplers.ddim import DDIMSampler
 from mdcore.diffusion.generation import grids_to_meshes, round_sdf, sample_grids, seeded_noise
@@ -97,12 +97,13 @@ def test_grids_to_meshes_is_the_same_with_either_extractor(cleanup):
 def test_cuda_sampling_runs_the_unet_channels_last_with_the_same_eps():
     """eps_predictor makes 3-D convolution weights channels-last on CUDA (cuDNN's faster
     layout without autograd); the U-Net follows its weights, and predicts the same noise."""
-    from md_plugins.denoisers.unet3d import UNet3D
+    from md_plugins.denoisers.unet3d import UNet3DConfig
+    from md_plugins.denoisers.unet3d_network import UNet3D
     from mdcore.diffusion.sampling import eps_predictor
 
     grid = build(16)
     torch.manual_seed(0)
-    model = UNet3D(grid, UNet3D.config_class.preset("tiny")).cuda().eval()
+    model = UNet3D(grid, UNet3DConfig.preset("tiny")).cuda().eval()
     torch.nn.init.normal_(model.out[-1].weight, std=0.1)
     x = torch.randn(2, grid.num_verts, 4, device="cuda")
     t = torch.tensor([5, 900], device="cuda")

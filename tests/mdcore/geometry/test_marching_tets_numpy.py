@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from md_plugins.extractors.marching_tets import MarchingTets
+from md_plugins.extractors.marching_tets_extractor import MarchingTets
 from md_plugins.grids.bcc import build
 from mdcore.errors import MdError
 from mdcore.geometry.cleanup import CleanupConfig, postprocess

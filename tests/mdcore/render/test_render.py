@@ -8,7 +8,7 @@ import pytest
 import torch
 import trimesh
 
-from md_plugins.renderers.torch_raster import TorchRasterizer
+from md_plugins.renderers.torch_rasterizer import TorchRasterizer
 from mdcore import pick
 from mdcore.errors import MdError
 from mdcore.geometry.mesh import Mesh

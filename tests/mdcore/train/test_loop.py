@@ -17,11 +17,11 @@ import mdcore
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.errors import MdError
 from mdcore.train.checkpoint import load_checkpoint
+from mdcore.train.config import TrainConfig
 from mdcore.train.data import GridDataset
 from mdcore.train.distributed import DistInfo
 from mdcore.train.logs import read_metrics
 from mdcore.train.loop import (
-    TrainConfig,
     Trainer,
     open_run,
     shift_offsets,
