@@ -88,6 +88,7 @@ def md_register_denoisers(register) -> None:
     presets = ", ".join(UNet3DConfig.PRESETS)
     register(
         NAME,
+        # priority: ``auto`` ranks the U-Net (the paper's network) above the graph net
         Deferred(
             "md_plugins.denoisers.unet3d_network:UNet3D", priority=20, config_class=UNet3DConfig
         ),

@@ -120,9 +120,6 @@ class UNet3D(nn.Module):
     :param config: a :class:`UNet3DConfig`; ``None`` means the ``small`` preset.
     """
 
-    #: ``auto`` ranks the U-Net (the paper's network) above the graph net
-    priority = 20
-    config_class = UNet3DConfig
     #: device types whose lattice runs channels-last (NDHWC) with the weights as they are:
     #: oneDNN's 3-D convolutions are fastest so (1.5x per call for ``compact`` at R=32 on a
     #: 2-core CPU); cuDNN's were not (paper preset, R=64, H200: eager sampling 20% and
