@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import inspect
 from pathlib import Path
 
@@ -61,3 +62,16 @@ def test_component_hook_points_to_existing_protocols(spec):
     assert named, "the hook's docstring names no contract in mdcore.protocols"
     for name in named:
         assert name in protocols.__all__ and hasattr(protocols, name)
+
+
+def test_the_mutation_run_names_only_files_that_exist(monkeypatch):
+    """tools/mutation.py lists modules and tests by path; a rename (marching_tets.py became
+    the plugin's registration and marching_tets_extractor.py its code) would drop them from
+    the run without a word, so the tool refuses to start, and here the list is checked."""
+    spec = importlib.util.spec_from_file_location("mutation_tool", REPO / "tools" / "mutation.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    assert tool.missing_paths() == []
+    monkeypatch.setitem(tool.SCOPE, "md_plugins/extractors/gone.py", ["x_*"])
+    monkeypatch.setattr(tool, "TESTS", [*tool.TESTS, "tests/test_gone.py"])
+    assert tool.missing_paths() == ["md_plugins/extractors/gone.py", "tests/test_gone.py"]

@@ -37,7 +37,7 @@ PACKAGES = {
 SCOPE = {
     "mdcore/geometry/marching_tets_numpy.py": ["x_*"],
     "mdcore/geometry/extract.py": ["x_*"],
-    "md_plugins/extractors/marching_tets.py": ["xǁMarchingTetsǁextract*"],
+    "md_plugins/extractors/marching_tets_extractor.py": ["xǁMarchingTetsǁextract*"],
     "mdcore/geometry/lattice.py": ["x_*"],
     "mdcore/render/interpolate.py": ["x_*"],
     "mdcore/render/screen.py": ["x_*"],
@@ -75,6 +75,17 @@ TESTS = [
 ]
 #: too slow to run per mutant (a minute each); the fit's bounds are checked by the others
 DESELECT = ["tests/mdcore/fit/test_fit.py::test_fitting_four_times_longer_is_not_worse"]
+
+
+def missing_paths() -> list[str]:
+    """SCOPE modules and TESTS files that are not in the repository (a module renamed or a
+    test file moved since this list was written): a run would silently skip them."""
+    missing = []
+    for module in SCOPE:
+        package, _, rest = module.partition("/")
+        if not (REPO / PACKAGES.get(package, package) / rest).is_file():
+            missing.append(module)
+    return missing + [test for test in TESTS if not (REPO / test).is_file()]
 
 
 def lines(values) -> str:
@@ -185,6 +196,9 @@ def main() -> int:
     parser.add_argument("--report-only", action="store_true", help="report the last run")
     parser.add_argument("names", nargs="*", help="mutant name globs (default: the scope)")
     args = parser.parse_args()
+    if missing := missing_paths():
+        print(f"tools/mutation.py names missing files: {', '.join(missing)}", file=sys.stderr)
+        return 2
     work = args.dir.resolve()
     globs = args.names or mutant_globs()
     if not args.report_only:
