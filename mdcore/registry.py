@@ -104,9 +104,18 @@ class Deferred:
         self.__dict__.update(attributes)
 
     def load(self) -> Callable[..., Any]:
-        """The factory itself, imported."""
+        """The factory itself, imported.
+
+        :raises PluginError: its module does not import, or lacks the attribute.
+        """
         module, _, name = self.target.partition(":")
-        return getattr(importlib.import_module(module), name)
+        try:
+            return getattr(importlib.import_module(module), name)
+        except (ImportError, AttributeError) as exc:
+            raise PluginError(
+                f"the factory {self.target} cannot be loaded ({type(exc).__name__}: {exc}); "
+                "reinstall the plugin that registers it, or block it with MD_DISABLE_PLUGINS"
+            ) from None
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         return self.load()(*args, **kwargs)

@@ -187,6 +187,15 @@ def test_deferred_factory_target_must_be_module_colon_name(target):
         Deferred(target)
 
 
+@pytest.mark.parametrize(
+    ("target", "cause"),
+    [("md_no_such_module:make", "ModuleNotFoundError"), ("json:no_such_name", "AttributeError")],
+)
+def test_deferred_factory_that_cannot_load_is_one_plugin_error(target, cause):
+    with pytest.raises(PluginError, match=f"the factory {target} cannot be loaded \\({cause}"):
+        Deferred(target)()
+
+
 def test_pick_reads_deferred_attributes_without_importing():
     class Ranked:
         @hookimpl
