@@ -37,7 +37,6 @@ class GridTables:
     :ivar case_weights: [4] bit weight of each corner.
     """
 
-    num_verts: int
     num_tets: int
     num_edges: int
     tets_flat: torch.Tensor
@@ -54,7 +53,6 @@ def grid_tables(grid: TetGrid, device: torch.device) -> GridTables:
     def build() -> GridTables:
         tensors = grid.tensors(device)
         return GridTables(
-            num_verts=grid.num_verts,
             num_tets=grid.num_tets,
             num_edges=grid.num_edges,
             tets_flat=tensors.tets.reshape(-1),
