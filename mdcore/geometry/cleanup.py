@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import trimesh
 
 from mdcore.geometry.mesh import Mesh
 
@@ -71,6 +70,8 @@ def remove_small_components(mesh: Mesh, *, min_fraction: float = 0.05, min_faces
     if mesh.is_empty:
         return mesh
     verts, faces = mesh.arrays()
+    import trimesh  # 0.7 s to import: not for the runtime's --help or md's start
+
     tm = trimesh.Trimesh(vertices=verts, faces=faces, process=False)
     labels = trimesh.graph.connected_component_labels(tm.face_adjacency, node_count=len(faces))
     sizes = np.bincount(labels)
@@ -92,6 +93,8 @@ def laplacian_smooth(mesh: Mesh, lam: float = 0.25, iterations: int = 5) -> Mesh
         return mesh
     verts, faces = mesh.arrays()
     used, inverse = np.unique(faces, return_inverse=True)
+    import trimesh
+
     tm = trimesh.Trimesh(vertices=verts[used], faces=inverse.reshape(faces.shape), process=False)
     trimesh.smoothing.filter_laplacian(
         tm,

@@ -16,6 +16,7 @@ from click.testing import CliRunner
 
 from md_cli.main import build_cli
 from md_exporters.runtime import FORMAT_VERSION, InputError, ModelFileError, OnnxModel
+from tests.conftest import modules_after
 
 NO_TORCH = Path(__file__).with_name("no_torch.py")
 
@@ -79,6 +80,15 @@ def test_the_blocker_stops_a_torch_import(exported, tmp_path):
     assert result.returncode != 0
     assert "ModuleNotFoundError: torch is blocked in this process (torch)" in result.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_runtime_imports_its_heavy_libraries_when_it_samples():
+    """An app that imports the runtime, or asks for its --help, waits for numpy alone: trimesh
+    (the mesh clean-up) took its --help from 0.2 s to 0.85 s on the 2-core machine."""
+    start = "import contextlib, io, md_exporters.runtime as r\n"
+    start += "with contextlib.suppress(SystemExit), contextlib.redirect_stdout(io.StringIO()):\n"
+    start += "    r.main(['--help'])"
+    assert modules_after(start, ("torch", "trimesh", "onnxruntime", "scipy")) == []
 
 
 def test_runtime_meshes_match_md_sample(exported, torch_free_samples, tmp_path):
