@@ -65,10 +65,14 @@ class SelfAttention(nn.Module):
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         """:param h: [B, C, D, D, D]. :returns: the same shape."""
-        b, c = h.shape[:2]
-        qkv = self.qkv(self.norm(h)).reshape(b, 3, self.heads, c // self.heads, -1)
-        q, k, v = qkv.transpose(-1, -2).unbind(1)  # each [B, heads, N, C / heads]
-        y = F.scaled_dot_product_attention(q, k, v)
+        c = h.shape[1]
+        # [B, N, 3C], channels innermost: CUDA's fused attention kernels take only q, k, v
+        # whose last dimension has stride 1, and otherwise fall back to unfused math (the
+        # profile of a paper-U-Net training step on an H200, 2026-12-20, had no attention
+        # kernel in it). A copy from channels-first, a view of a channels-last lattice.
+        tokens = self.qkv(self.norm(h)).flatten(2).transpose(1, 2).contiguous()
+        heads = tokens.unflatten(2, (3, self.heads, c // self.heads)).permute(2, 0, 3, 1, 4)
+        y = F.scaled_dot_product_attention(*heads.unbind(0))  # each [B, heads, N, C / heads]
         return h + self.proj(y.transpose(-1, -2).reshape(h.shape))
 
 

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 import torch
+import torch.nn.functional as F
 from scipy.sparse.csgraph import shortest_path
 from torch import nn
 
@@ -19,7 +20,7 @@ from md_plugins.denoisers import gnn, unet3d
 from md_plugins.denoisers.gnn import GNNConfig
 from md_plugins.denoisers.gnn_network import GNN
 from md_plugins.denoisers.unet3d import UNet3DConfig
-from md_plugins.denoisers.unet3d_network import UNet3D
+from md_plugins.denoisers.unet3d_network import SelfAttention, UNet3D
 from md_plugins.grids.bcc import bcc_grid
 from mdcore.diffusion.denoiser import Denoiser, DenoiserFactory
 from mdcore.errors import MdError
@@ -187,6 +188,42 @@ def test_unet_change_is_strongest_near_the_vertex():
     steps = np.abs(grid.lattice_index - grid.lattice_index[v]).max(1)
     neighbours = hops_from(grid, v) == 1
     assert change[neighbours].mean() > 3 * change[steps >= 4].mean()
+
+
+def reference_attention(module: SelfAttention, h: torch.Tensor) -> torch.Tensor:
+    """softmax(q k^T / sqrt(d)) v per head, written out: qkv's channels are (q, k, v) x
+    heads x d, the order the bundled model's weights were trained in."""
+    b, c = h.shape[:2]
+    d = c // module.heads
+    qkv = module.qkv(module.norm(h)).reshape(b, 3, module.heads, d, -1)
+    q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]  # [B, heads, d, N]
+    weights = torch.softmax(torch.einsum("bhdn,bhdm->bhnm", q, k) / d**0.5, dim=-1)
+    y = torch.einsum("bhnm,bhdm->bhdn", weights, v).reshape(h.shape)
+    return h + module.proj(y)
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_attention_is_softmax_attention_and_hands_sdpa_contiguous_heads(channels_last, monkeypatch):
+    cfg = UNet3DConfig.preset("tiny")
+    module = SelfAttention(8, cfg).double()
+    h = torch.randn(2, 8, 4, 4, 4, dtype=torch.float64)
+    if channels_last:
+        module.to(memory_format=torch.channels_last_3d)
+        h = h.contiguous(memory_format=torch.channels_last_3d)
+    strides = []
+    sdpa = F.scaled_dot_product_attention
+
+    def recording(q, k, v, *args, **kwargs):
+        strides.append([x.stride(-1) for x in (q, k, v)])
+        return sdpa(q, k, v, *args, **kwargs)
+
+    monkeypatch.setattr(F, "scaled_dot_product_attention", recording)
+    with torch.no_grad():
+        out = module(h)
+        expected = reference_attention(module, h)
+    torch.testing.assert_close(out, expected, rtol=1e-10, atol=1e-10)
+    # CUDA's fused kernels refuse any other stride and fall back to float32 math
+    assert strides == [[1, 1, 1]]
 
 
 @pytest.mark.parametrize("cls", DENOISERS)
