@@ -222,7 +222,7 @@ def test_attention_is_softmax_attention_and_hands_sdpa_contiguous_heads(channels
         out = module(h)
         expected = reference_attention(module, h)
     torch.testing.assert_close(out, expected, rtol=1e-10, atol=1e-10)
-    # CUDA's fused kernels refuse any other stride and fall back to float32 math
+    # CUDA's fused kernels refuse any other stride and fall back to unfused math
     assert strides == [[1, 1, 1]]
 
 
