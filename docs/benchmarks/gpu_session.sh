@@ -2,7 +2,8 @@
 # The GPU measurements of docs/benchmarks.md in one run on a machine that has torch with CUDA
 # (no network needed): installs md (no dependencies) into /tmp, runs the CUDA tests and the
 # benchmarks, and ends with the tables. trimesh, if missing, is taken from wheels in .whl/.
-# Usage: bash docs/benchmarks/gpu_session.sh [sections...]
+# Usage: bash docs/benchmarks/gpu_session.sh [sections...]  (not through `| tail`: a call cut
+# at its time limit then returns nothing, while $OUT/tables.txt keeps every finished table)
 # Sections run in the order given (put first what matters most: a lease may end mid-run);
 # default: tests peak fit quality sample train compile probe probe_train paper (compile is
 # compile_train then compile_sample, which a short lease can take alone; train is train_paper
