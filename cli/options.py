@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from mdcore.diffusion.generation import MAX_SEED
 from mdcore.errors import MdError
 
 
@@ -38,7 +39,7 @@ class ManyValues(click.Option):
 
 
 #: a sample's seed: sample i of a run draws from seed + i, which torch generators hold in an int64
-SEED = click.IntRange(0, 2**32 - 1)
+SEED = click.IntRange(0, MAX_SEED)
 
 
 #: ``--overwrite`` of the verbs that write a folder of results with a log (md sample, ...)

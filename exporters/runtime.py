@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from mdcore import registry as mdcore_registry
-from mdcore.diffusion.generation import grids_to_meshes, sample_grids, seeded_noise
+from mdcore.diffusion.generation import MAX_SEED, grids_to_meshes, sample_grids, seeded_noise
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.errors import MdError
 from mdcore.geometry.cleanup import CleanupConfig
@@ -209,8 +209,8 @@ def check_out(out: str | Path) -> None:
 
 def _seed(text: str) -> int:
     value = int(text)
-    if not 0 <= value <= 2**32 - 1:  # md sample's range (md_cli.options.SEED)
-        raise argparse.ArgumentTypeError(f"{value}: must be in 0..4294967295")
+    if not 0 <= value <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"{value}: must be in 0..{MAX_SEED}")
     return value
 
 

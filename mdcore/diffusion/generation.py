@@ -34,6 +34,10 @@ def round_sdf(x: Array) -> Array:
     return where(as_mask(SDF_CHANNEL, x), signs, x)
 
 
+#: the largest seed a sample takes (md sample --seed, the runtime's --seed)
+MAX_SEED = 2**32 - 1
+
+
 def seeded_noise(seeds: Sequence[int], num_verts: int) -> tuple[np.ndarray, np.ndarray]:
     """The two starting noises of each sample, float32 [B, V, 4] each: x_T of the first pass
     and that of the refinement pass, drawn from ``numpy.random.default_rng(seed)`` per sample.
