@@ -46,7 +46,7 @@ def _verbs(group: click.Group, prefix: str = ""):
 def test_md_help_waits_for_no_torch_mesh_or_science_library():
     """Verbs import torch, trimesh and scipy (and md bench its timers) when they run, and the
     built-in plugins register deferred factories: md --help took 5.5 s with all of them
-    imported, 3.6 s with torch alone, 0.44 s now."""
+    imported, 3.6 s with torch alone; 1.78 s with torch and 0.20 s without on 2026-12-20."""
     start_up = "from md_cli.main import build_cli; build_cli(); import mdcore; mdcore.describe()"
     heavy = ("torch", "trimesh", "scipy", "warp", "onnxruntime", "md_cli.bench.train")
     assert modules_after(start_up, heavy) == []
