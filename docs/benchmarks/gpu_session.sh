@@ -53,7 +53,7 @@ layout_train() {  # the compiled step as md trains it, then with inductor's chan
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
       --only "train compiled NCDHW" --inductor force_layout_optimization=True
 }
-profile() {  # where the GPU time of a compiled training step and forward goes
+profile() {  # where the GPU time of a compiled training step (either layout) and forward goes
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only profile
 }
 train_paper() {

@@ -272,6 +272,9 @@ def main() -> None:
         "profile train compiled NCDHW": lambda: breakdown(
             train_call(args, "bf16", False, True, device), device
         ),
+        "profile train compiled NDHWC": lambda: breakdown(
+            train_call(args, "bf16", True, True, device), device
+        ),
         "profile fwd compiled NDHWC": lambda: breakdown(
             forward_call(args, True, True, device), device
         ),
