@@ -101,6 +101,7 @@ class Deferred:
         if not (sep and module and name):
             raise PluginError(f"deferred factory {target!r}: write it as 'module:attribute'")
         self.target = target
+        self._module, self._name = module, name
         self.__dict__.update(attributes)
 
     def load(self) -> Callable[..., Any]:
@@ -108,9 +109,8 @@ class Deferred:
 
         :raises PluginError: its module does not import, or lacks the attribute.
         """
-        module, _, name = self.target.partition(":")
         try:
-            return getattr(importlib.import_module(module), name)
+            return getattr(importlib.import_module(self._module), self._name)
         except (ImportError, AttributeError) as exc:
             raise PluginError(
                 f"the factory {self.target} cannot be loaded ({type(exc).__name__}: {exc}); "
