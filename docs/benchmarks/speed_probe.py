@@ -246,6 +246,8 @@ def main() -> None:
         torch.backends.cudnn.benchmark_limit = args.cudnn_limit
     for setting in args.inductor:
         key, value = setting.split("=", 1)
+        if not hasattr(torch._inductor.config, key):
+            parser.error(f"torch {torch.__version__} has no inductor setting {key}")
         setattr(torch._inductor.config, key, ast.literal_eval(value))
     device = torch.device(args.device)
     torch.backends.cudnn.benchmark = device.type == "cuda"
