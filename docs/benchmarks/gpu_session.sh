@@ -53,12 +53,6 @@ layout_train() {  # the compiled step as md trains it, then with inductor's chan
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
       --only "train compiled NCDHW" --inductor force_layout_optimization=True
 }
-reindex_train() {  # both compiled steps with inductor's loop reindexing after fusion off: it can
-                   # cost a GroupNorm's pointwise kernel its coalescing (pytorch/pytorch#189488),
-                   # a lead for the channels-last step's 42 ms kernel
-  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
-      --only "train compiled NDHWC" "train compiled NCDHW" --inductor loop_reindexing_after_fusion=False
-}
 profile() {  # where the GPU time of a compiled training step (either layout) and forward goes
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only profile
 }
