@@ -53,6 +53,13 @@ layout_train() {  # the compiled step as md trains it, then with inductor's chan
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
       --only "train compiled NCDHW" --inductor force_layout_optimization=True
 }
+ndhwc_code() {  # the channels-last compiled step's generated kernels, for the one that takes
+                # 42 ms against its channels-first twin's 3.5 (docs/benchmarks.md, 2026-12-20):
+                # its indexing says which access is strided; gzipped into $OUT
+  TORCH_LOGS=output_code python3 docs/benchmarks/speed_probe.py --res 64 --preset paper \
+      --device cuda --only "train compiled NDHWC" 2>&1 | gzip > "${OUT:-/tmp}/ndhwc_output_code.txt.gz"
+  zcat "${OUT:-/tmp}/ndhwc_output_code.txt.gz" | grep -E '^train compiled' || true
+}
 profile() {  # where the GPU time of a compiled training step (either layout) and forward goes
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only profile
 }
