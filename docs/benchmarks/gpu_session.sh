@@ -53,6 +53,12 @@ layout_train() {  # the compiled step as md trains it, then with inductor's chan
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
       --only "train compiled NCDHW" --inductor force_layout_optimization=True
 }
+lattice_train() {  # the compiled step with the lattice channels-last and the weights not (cuDNN
+                   # then takes channels-last activations, and inductor's bf16 casts of the
+                   # weights can write them in the order it asks for), and its profile
+  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
+      --only "train compiled lattice" "profile train compiled lattice"
+}
 ndhwc_code() {  # the channels-last compiled step's generated kernels, for the one that takes
                 # 42 ms against its channels-first twin's 3.5 (docs/benchmarks.md, 2026-12-20):
                 # its indexing says which access is strided; gzipped into $OUT

@@ -4,8 +4,9 @@ Times, on one card: cuDNN's 3-D convolutions of the paper U-Net's finest level a
 NCDHW, in NDHWC (channels-last, weights too) and as conv2d over depth slices (two ways); the
 ``unet3d`` denoiser's forward (sampling: no autograd, batch --batch) eager and compiled in
 both layouts, with bf16 weights, and compiled with its 3x3x3 convolutions as depth-slice
-conv2d; the full training step (:class:`mdcore.train.loop.Trainer`) compiled in both layouts
-and with the slices; and where the GPU time of a compiled training step and a compiled
+conv2d; the full training step (:class:`mdcore.train.loop.Trainer`) compiled in both layouts,
+with only the lattice channels-last (``lattice``: the weights as they are) and with the
+slices; and where the GPU time of a compiled training step and a compiled
 forward goes (``profile ...``: kernel time by kind, from ``torch.profiler``). Prints one
 table. Run on the GPU machine by docs/benchmarks/gpu_session.sh (sections ``probe``,
 ``probe_train``, ``profile``); on a CPU it times the same variants.
@@ -34,12 +35,14 @@ from mdcore.train.loop import Trainer
 CL = torch.channels_last_3d
 
 
-def build(res: int, preset: str, channels_last: bool, device: torch.device):
+def build(res: int, preset: str, layout: str, device: torch.device):
+    """``layout``: NCDHW; NDHWC (the lattice and the weights channels-last); lattice (the
+    lattice channels-last, the weights as they are: what md runs on a CPU)."""
     grid = registry.get("grid", "bcc")(resolution=res)
     factory = registry.get("denoiser", "unet3d")
     model = factory(grid, factory.config_class.preset(preset)).to(device)
-    model.channels_last = frozenset({device.type}) if channels_last else frozenset()
-    if channels_last:
+    model.channels_last = frozenset() if layout == "NCDHW" else frozenset({device.type})
+    if layout == "NDHWC":
         model = model.to(memory_format=CL)
     return grid, model
 
@@ -118,10 +121,10 @@ def conv_ms(args, c_in: int, c_out: int, layout: str, device) -> tuple[float, fl
 
 
 def forward_call(
-    args, channels_last: bool, compiled: bool, device, bf16_weights=False, slices=None
+    args, layout: str, compiled: bool, device, bf16_weights=False, slices=None
 ) -> Callable[[], None]:
     """One sampling forward of the U-Net (no autograd, bf16 autocast) at batch --batch."""
-    grid, model = build(args.res, args.preset, channels_last, device)
+    grid, model = build(args.res, args.preset, layout, device)
     model.eval()
     if slices:
         use_slices(model, slices)
@@ -141,17 +144,17 @@ def forward_call(
 
 
 def forward_ms(
-    args, channels_last: bool, compiled: bool, device, bf16_weights=False, slices=None
+    args, layout: str, compiled: bool, device, bf16_weights=False, slices=None
 ) -> float:
-    call = forward_call(args, channels_last, compiled, device, bf16_weights, slices)
+    call = forward_call(args, layout, compiled, device, bf16_weights, slices)
     return median_ms(call, device, 3, args.repeats)
 
 
 def train_call(
-    args, precision: str, channels_last: bool, compiled: bool, device, slices=None
+    args, precision: str, layout: str, compiled: bool, device, slices=None
 ) -> Callable[[], object]:
     """One :class:`Trainer` step at batch --train-batch (each call the next step)."""
-    grid, model = build(args.res, args.preset, channels_last, device)
+    grid, model = build(args.res, args.preset, layout, device)
     if slices:
         use_slices(model, slices)
     config = TrainConfig(batch=args.train_batch, precision=precision, compile=compiled)
@@ -162,9 +165,9 @@ def train_call(
 
 
 def train_ms(
-    args, precision: str, channels_last: bool, compiled: bool, device, slices=None
+    args, precision: str, layout: str, compiled: bool, device, slices=None
 ) -> float:
-    call = train_call(args, precision, channels_last, compiled, device, slices)
+    call = train_call(args, precision, layout, compiled, device, slices)
     return median_ms(call, device, 4, args.repeats)
 
 
@@ -260,28 +263,32 @@ def main() -> None:
         "conv 256>128 2Din": lambda: conv_ms(args, 256, 128, "2Din", device),
         "conv 128>128 2Dout": lambda: conv_ms(args, 128, 128, "2Dout", device),
         "conv 256>128 2Dout": lambda: conv_ms(args, 256, 128, "2Dout", device),
-        "fwd eager NCDHW": lambda: forward_ms(args, False, False, device),
-        "fwd eager NDHWC": lambda: forward_ms(args, True, False, device),
-        "fwd eager NCDHW bf16w": lambda: forward_ms(args, False, False, device, True),
-        "fwd compiled NCDHW": lambda: forward_ms(args, False, True, device),
-        "fwd compiled NDHWC": lambda: forward_ms(args, True, True, device),
-        "fwd compiled 2Din": lambda: forward_ms(args, True, True, device, slices="2Din"),
-        "fwd compiled 2Dout": lambda: forward_ms(args, True, True, device, slices="2Dout"),
-        "train compiled NCDHW": lambda: train_ms(args, "bf16", False, True, device),
-        "train compiled NDHWC": lambda: train_ms(args, "bf16", True, True, device),
-        "train compiled 2Din": lambda: train_ms(args, "bf16", True, True, device, "2Din"),
-        "train compiled 2Dout": lambda: train_ms(args, "bf16", True, True, device, "2Dout"),
+        "fwd eager NCDHW": lambda: forward_ms(args, "NCDHW", False, device),
+        "fwd eager NDHWC": lambda: forward_ms(args, "NDHWC", False, device),
+        "fwd eager NCDHW bf16w": lambda: forward_ms(args, "NCDHW", False, device, True),
+        "fwd compiled NCDHW": lambda: forward_ms(args, "NCDHW", True, device),
+        "fwd compiled NDHWC": lambda: forward_ms(args, "NDHWC", True, device),
+        "fwd compiled 2Din": lambda: forward_ms(args, "NDHWC", True, device, slices="2Din"),
+        "fwd compiled 2Dout": lambda: forward_ms(args, "NDHWC", True, device, slices="2Dout"),
+        "train compiled NCDHW": lambda: train_ms(args, "bf16", "NCDHW", True, device),
+        "train compiled NDHWC": lambda: train_ms(args, "bf16", "NDHWC", True, device),
+        "train compiled lattice": lambda: train_ms(args, "bf16", "lattice", True, device),
+        "train compiled 2Din": lambda: train_ms(args, "bf16", "NDHWC", True, device, "2Din"),
+        "train compiled 2Dout": lambda: train_ms(args, "bf16", "NDHWC", True, device, "2Dout"),
         "profile train compiled NCDHW": lambda: breakdown(
-            train_call(args, "bf16", False, True, device), device
+            train_call(args, "bf16", "NCDHW", True, device), device
         ),
         "profile train compiled NDHWC": lambda: breakdown(
-            train_call(args, "bf16", True, True, device), device
+            train_call(args, "bf16", "NDHWC", True, device), device
+        ),
+        "profile train compiled lattice": lambda: breakdown(
+            train_call(args, "bf16", "lattice", True, device), device
         ),
         "profile fwd compiled NDHWC": lambda: breakdown(
-            forward_call(args, True, True, device), device
+            forward_call(args, "NDHWC", True, device), device
         ),
-        "train eager NCDHW": lambda: train_ms(args, "bf16", False, False, device),
-        "train fp32 eager NCDHW": lambda: train_ms(args, "fp32", False, False, device),
+        "train eager NCDHW": lambda: train_ms(args, "bf16", "NCDHW", False, device),
+        "train fp32 eager NCDHW": lambda: train_ms(args, "fp32", "NCDHW", False, device),
     }
     rows = []
     for name, run in variants.items():
