@@ -30,8 +30,14 @@ for _ in range(10):
     start.record(); a @ b; end.record(); torch.cuda.synchronize()
     times.append(start.elapsed_time(end))
 times.sort()
-print(f"bf16 matmul: {2 * 8192**3 / (times[5] * 1e-3) / 1e12:.0f} TFLOP/s")
+rate = 2 * 8192**3 / (times[5] * 1e-3) / 1e12
+print(f"bf16 matmul: {rate:.0f} TFLOP/s")
+open("/tmp/bf16_tflops", "w").write(f"{rate:.0f}")
 PY
+}
+measured_peak() {  # --peak-tflops of the measured bf16 rate once `peak` has run: MFU then reads
+                   # as the share of it that #10 asks for
+  [[ -s /tmp/bf16_tflops ]] && echo "--peak-tflops $(cat /tmp/bf16_tflops)"
 }
 probe() {
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only conv fwd
@@ -95,12 +101,17 @@ compiled() {  # md bench VERB ARGS... --compile, its recompilations logged to $O
 compile_train() {
   echo "## compiled training"
   compiled train --denoiser unet3d --preset paper --res 64 --batch 4 --precision bf16 \
-      --steps 10 --warmup 8 --device cuda
+      --steps 10 --warmup 8 --device cuda $(measured_peak)
 }
 compile_sample() {
   echo "## compiled sampling"
   compiled sample --res 64 --preset paper --sampler ddim --steps 100 --batch 16 \
       --precision bf16 --device cuda
+}
+compile_small() {
+  echo "## compiled training, small"
+  compiled train --denoiser unet3d --preset small --res 32 64 --batch 16 --precision bf16 \
+      --steps 10 --warmup 8 --device cuda
 }
 compile() {
   compile_train
