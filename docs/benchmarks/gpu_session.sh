@@ -52,13 +52,6 @@ tuned_train() {  # the compiled step with every cuDNN algorithm timed, then with
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
       --only "train compiled NCDHW" --inductor coordinate_descent_tuning=True
 }
-layout_train() {  # the compiled step as md trains it, then with inductor's channels-last layout
-                  # forced (its heuristic declines it for a decoder whose convs halve channels)
-  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
-      --only "train compiled NCDHW"
-  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
-      --only "train compiled NCDHW" --inductor force_layout_optimization=True
-}
 lattice_train() {  # the compiled step with the lattice channels-last and the weights not (cuDNN
                    # then takes channels-last activations, and inductor's bf16 casts of the
                    # weights can write them in the order it asks for), and its profile
