@@ -143,9 +143,7 @@ def forward_call(
     return call
 
 
-def forward_ms(
-    args, layout: str, compiled: bool, device, bf16_weights=False, slices=None
-) -> float:
+def forward_ms(args, layout: str, compiled: bool, device, bf16_weights=False, slices=None) -> float:
     call = forward_call(args, layout, compiled, device, bf16_weights, slices)
     return median_ms(call, device, 3, args.repeats)
 
@@ -164,9 +162,7 @@ def train_call(
     return lambda: trainer.step(x, next(steps))
 
 
-def train_ms(
-    args, precision: str, layout: str, compiled: bool, device, slices=None
-) -> float:
+def train_ms(args, precision: str, layout: str, compiled: bool, device, slices=None) -> float:
     call = train_call(args, precision, layout, compiled, device, slices)
     return median_ms(call, device, 4, args.repeats)
 
