@@ -42,9 +42,8 @@ TILE = 256
     "--view",
     "view_index",
     type=click.IntRange(0, ORBIT_VIEWS - 1),
-    help=f"With --mesh: view K of {ORBIT_VIEWS} around the shape, {ORBIT_ELEVATION_DEG:g} degrees "
-    "up, 0 from +z "
-    "[default: 0].",
+    help=f"With --mesh: view K of {ORBIT_VIEWS} around the shape, {ORBIT_ELEVATION_DEG:g} "
+    "degrees up, 0 from +z [default: 0].",
 )
 @click.option(
     "--size", type=click.IntRange(8), help="With --mesh: the view's pixels [default: 128]."
