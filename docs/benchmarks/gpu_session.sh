@@ -52,12 +52,6 @@ tuned_train() {  # the compiled step with every cuDNN algorithm timed, then with
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
       --only "train compiled NCDHW" --inductor coordinate_descent_tuning=True
 }
-lattice_train() {  # the compiled step with the lattice channels-last and the weights not (cuDNN
-                   # then takes channels-last activations, and inductor's bf16 casts of the
-                   # weights can write them in the order it asks for), and its profile
-  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
-      --only "train compiled lattice" "profile train compiled lattice"
-}
 ndhwc_code() {  # the channels-last compiled step's generated kernels, for the one that takes
                 # 42 ms against its channels-first twin's 3.5 (docs/benchmarks.md, 2026-12-20):
                 # its indexing says which access is strided; gzipped into $OUT

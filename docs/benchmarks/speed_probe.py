@@ -4,9 +4,8 @@ Times, on one card: cuDNN's 3-D convolutions of the paper U-Net's finest level a
 NCDHW, in NDHWC (channels-last, weights too) and as conv2d over depth slices (two ways); the
 ``unet3d`` denoiser's forward (sampling: no autograd, batch --batch) eager and compiled in
 both layouts, with bf16 weights, and compiled with its 3x3x3 convolutions as depth-slice
-conv2d; the full training step (:class:`mdcore.train.loop.Trainer`) compiled in both layouts,
-with only the lattice channels-last (``lattice``: the weights as they are) and with the
-slices; and where the GPU time of a compiled training step and a compiled
+conv2d; the full training step (:class:`mdcore.train.loop.Trainer`) compiled in both layouts
+and with the slices; and where the GPU time of a compiled training step and a compiled
 forward goes (``profile ...``: kernel time by kind, from ``torch.profiler``). Prints one
 table. Run on the GPU machine by docs/benchmarks/gpu_session.sh (sections ``probe``,
 ``probe_train``, ``profile``); on a CPU it times the same variants.
@@ -36,12 +35,11 @@ CL = torch.channels_last_3d
 
 
 def build(res: int, preset: str, layout: str, device: torch.device):
-    """``layout``: NCDHW; NDHWC (the lattice and the weights channels-last); lattice (the
-    lattice channels-last, the weights as they are: what md runs on a CPU)."""
+    """``layout``: NCDHW or NDHWC (the lattice and the weights channels-last)."""
     grid = registry.get("grid", "bcc")(resolution=res)
     factory = registry.get("denoiser", "unet3d")
     model = factory(grid, factory.config_class.preset(preset)).to(device)
-    model.channels_last = frozenset() if layout == "NCDHW" else frozenset({device.type})
+    model.channels_last = frozenset()
     if layout == "NDHWC":
         model = model.to(memory_format=CL)
     return grid, model
@@ -268,7 +266,6 @@ def main() -> None:
         "fwd compiled 2Dout": lambda: forward_ms(args, "NDHWC", True, device, slices="2Dout"),
         "train compiled NCDHW": lambda: train_ms(args, "bf16", "NCDHW", True, device),
         "train compiled NDHWC": lambda: train_ms(args, "bf16", "NDHWC", True, device),
-        "train compiled lattice": lambda: train_ms(args, "bf16", "lattice", True, device),
         "train compiled 2Din": lambda: train_ms(args, "bf16", "NDHWC", True, device, "2Din"),
         "train compiled 2Dout": lambda: train_ms(args, "bf16", "NDHWC", True, device, "2Dout"),
         "profile train compiled NCDHW": lambda: breakdown(
@@ -276,9 +273,6 @@ def main() -> None:
         ),
         "profile train compiled NDHWC": lambda: breakdown(
             train_call(args, "bf16", "NDHWC", True, device), device
-        ),
-        "profile train compiled lattice": lambda: breakdown(
-            train_call(args, "bf16", "lattice", True, device), device
         ),
         "profile fwd compiled NDHWC": lambda: breakdown(
             forward_call(args, "NDHWC", True, device), device
