@@ -27,7 +27,7 @@ test: lint
 	$(BIN)/python -m pytest -n auto --maxprocesses 4
 
 # Mutation testing of the numeric core (tools/mutation.py, docs/testing.md): by hand, never
-# part of test or CI, about 25 minutes on one core. mutmut goes into the venv on first use.
+# part of test or CI, most of an hour. mutmut goes into the venv on first use.
 MUTMUT := mutmut==3.10.0
 
 $(BIN)/mutmut: $(VENV)/.installed

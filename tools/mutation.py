@@ -1,12 +1,12 @@
 """``make mutation``: mutmut on md's numeric core, in a throw-away copy of the tree.
 
-By hand, not in CI: about 25 minutes on one core. The copy lays each import package out
-under its import name (``plugins/`` as ``md_plugins/`` and so on), so that mutmut's module
-names (taken from file paths) are the ones the code is imported as; nothing in the working
-tree is touched. Each mutant runs only the tests that reached its function (mutmut's stats
-run), fastest first, stopping at the first failure. The report (counts per module, every
-survivor's diff) is printed and written to ``<dir>/report.md``; docs/testing.md keeps the
-last one and says why each survivor is acceptable.
+By hand, not in CI: most of an hour (docs/testing.md keeps the last runs' times). The copy
+lays each import package out under its import name (``plugins/`` as ``md_plugins/`` and so
+on), so that mutmut's module names (taken from file paths) are the ones the code is imported
+as; nothing in the working tree is touched. Each mutant runs only the tests that reached its
+function (mutmut's stats run), fastest first, stopping at the first failure. The report
+(counts per module, every survivor's diff) is printed and written to ``<dir>/report.md``;
+docs/testing.md keeps the last one and says why each survivor is acceptable.
 
     python tools/mutation.py [--dir build/mutation] [--max-children 1] [NAME_GLOB ...]
 """
@@ -51,6 +51,10 @@ SCOPE = {
     "md_plugins/samplers/ddpm.py": ["xǁDDPMSamplerǁ*"],
     "md_plugins/samplers/ddim.py": ["xǁDDIMSamplerǁ*"],
     "md_plugins/samplers/euler_maruyama.py": ["xǁEulerMaruyamaSamplerǁ*"],
+    "mdcore/eval/generative.py": ["x_*"],
+    "mdcore/eval/surface_quality.py": ["x_*"],
+    "mdcore/train/ema.py": ["xǁEMAǁ*", "x__averaged*"],
+    "mdcore/train/data.py": ["x_epoch_order*", "xǁBatchOrderǁ*"],
 }
 
 #: the tests mutmut may run: the fast, targeted ones of those modules (the stats run finds
@@ -72,6 +76,10 @@ TESTS = [
     "tests/mdcore/diffusion/test_loop.py",
     "tests/mdcore/diffusion/test_arrays.py",
     "tests/md_plugins/samplers/test_samplers.py",
+    "tests/mdcore/eval/test_generative.py",
+    "tests/mdcore/eval/test_surface_quality.py",
+    "tests/mdcore/train/test_ema.py",
+    "tests/mdcore/train/test_data.py",
 ]
 #: too slow to run per mutant (a minute each); the fit's bounds are checked by the others
 DESELECT = ["tests/mdcore/fit/test_fit.py::test_fitting_four_times_longer_is_not_worse"]
@@ -158,7 +166,7 @@ def in_scope(name: str, globs: list[str]) -> bool:
     return any(fnmatch(name, g) for g in globs)
 
 
-def report(work: Path, globs: list[str], seconds: float) -> str:
+def report(work: Path, globs: list[str], seconds: float, workers: int) -> str:
     found = {k: v for k, v in statuses(work).items() if in_scope(k, globs)}
     by_module: dict[str, Counter] = defaultdict(Counter)
     for name, status in found.items():
@@ -167,7 +175,8 @@ def report(work: Path, globs: list[str], seconds: float) -> str:
     total = Counter(found.values())
     out = [
         f"mutmut {mutmut_version()} on {len(found)} mutants in {seconds / 60:.0f} min "
-        f"(one core): " + ", ".join(f"{total[k]} {k}" for k in kinds),
+        f"({workers} worker{'s' if workers > 1 else ''}): "
+        + ", ".join(f"{total[k]} {k}" for k in kinds),
         "",
         "| module | " + " | ".join(kinds) + " |",
         "| --- |" + " --- |" * len(kinds),
@@ -208,8 +217,9 @@ def main() -> int:
         if done.returncode != 0:
             print(f"mutmut run exited {done.returncode}", file=sys.stderr)
             return done.returncode
-        (work / "seconds").write_text(f"{time.time() - began:.0f}\n")
-    text = report(work, globs, float((work / "seconds").read_text()))
+        (work / "seconds").write_text(f"{time.time() - began:.0f} {args.max_children}\n")
+    seconds, workers = (work / "seconds").read_text().split()
+    text = report(work, globs, float(seconds), int(workers))
     (work / "report.md").write_text(text)
     print(text)
     return 0

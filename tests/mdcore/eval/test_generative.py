@@ -12,6 +12,7 @@ from mdcore.errors import MdError
 from mdcore.eval.generative import (
     EMD_TOLERANCE,
     JSD_RESOLUTION,
+    auction,
     emd_approx,
     emd_exact,
     evaluate,
@@ -40,11 +41,21 @@ def chamfer_reference(x: np.ndarray, y: np.ndarray) -> float:
     return d.min(1).mean() + d.min(0).mean()
 
 
-def cd_metrics_reference(gen: np.ndarray, ref: np.ndarray) -> tuple[float, float, float]:
-    """MMD, COV and 1-NNA under CD, one pair and one shape at a time."""
+def emd_reference(x: np.ndarray, y: np.ndarray) -> float:
+    from scipy.optimize import linear_sum_assignment
+
+    cost = np.sqrt(((x[:, None, :] - y[None, :, :]) ** 2).sum(-1))
+    rows, cols = linear_sum_assignment(cost)
+    return cost[rows, cols].mean()
+
+
+def metrics_reference(
+    gen: np.ndarray, ref: np.ndarray, distance=chamfer_reference
+) -> tuple[float, float, float]:
+    """MMD, COV and 1-NNA under ``distance``, one pair and one shape at a time."""
     union = list(ref) + list(gen)
     is_ref = [True] * len(ref) + [False] * len(gen)
-    d = [[chamfer_reference(x, y) for y in union] for x in union]
+    d = [[distance(x, y) for y in union] for x in union]
     nearest_gen = [min(d[r][len(ref) + s] for s in range(len(gen))) for r in range(len(ref))]
     mmd = sum(nearest_gen) / len(ref)
     covered = set()
@@ -70,6 +81,7 @@ def test_normalise_centres_the_box_and_makes_its_longest_side_one():
     assert torch.allclose(ratios, ratios[:, :1].expand(-1, 3))  # one scale on every axis
     single = normalise(points[0])
     assert torch.allclose(single, out[0])
+    assert torch.allclose(normalise(points * 1e-3), out, atol=1e-5)  # small shapes grow
     with pytest.raises(MdError, match="coincide"):
         normalise(torch.ones(5, 3))
 
@@ -85,7 +97,7 @@ def test_pairwise_chamfer_equals_brute_force():
 
 def test_cd_metrics_equal_a_direct_computation():
     gen, ref = clouds(3, 7, 32), clouds(4, 6, 32)
-    mmd, cov, nna = cd_metrics_reference(gen.numpy(), ref.numpy())
+    mmd, cov, nna = metrics_reference(gen.numpy(), ref.numpy())
     m_rs, m_rr, m_ss = pairwise_chamfer(ref, gen), pairwise_chamfer(ref), pairwise_chamfer(gen)
     assert mmd_cov(m_rs) == pytest.approx((mmd, cov), rel=1e-10)
     assert one_nna(m_rr, m_rs, m_ss) == pytest.approx(nna, rel=1e-10)
@@ -125,14 +137,76 @@ def test_approximate_emd_is_within_its_tolerance_of_the_exact_matching():
     assert (approx[:5] <= exact[:5] * (1 + EMD_TOLERANCE) + 1e-6).all()
 
 
+def test_emd_metrics_equal_a_direct_computation():
+    gen, ref = clouds(13, 5, 24), clouds(14, 4, 24)
+    mmd, cov, nna = metrics_reference(gen.numpy(), ref.numpy(), emd_reference)
+    metrics = evaluate(gen, ref, emd="exact")
+    assert metrics.mmd_emd == pytest.approx(1e2 * mmd, rel=1e-10)
+    assert metrics.cov_emd == pytest.approx(1e2 * cov, rel=1e-10)
+    assert metrics.nna_emd == pytest.approx(1e2 * nna, rel=1e-10)
+
+
+def test_mmd_and_cov_read_each_reference_against_the_generated_shapes():
+    # both generated shapes are nearest reference 0, while each reference is nearest a
+    # different generated shape: COV is 1/2, not 1
+    m_rs = torch.tensor([[0.0, 1.0], [2.0, 1.5]])
+    assert mmd_cov(m_rs) == (0.75, 0.5)
+
+
+@pytest.mark.parametrize("emd", ["approx", "exact"])
+def test_evaluate_reports_progress_shares_that_add_up_to_one(emd):
+    shares = []
+    evaluate(clouds(15, 3, 16), clouds(16, 4, 16), emd=emd, on_progress=shares.append)
+    assert len(shares) >= 6 and all(share > 0 for share in shares)
+    assert sum(shares) == pytest.approx(1.0, rel=1e-12)
+
+
+def test_evaluate_refuses_sets_it_cannot_compare():
+    x = clouds(17, 2, 16)
+    with pytest.raises(MdError, match="unknown EMD method 'fast'; use approx or exact"):
+        evaluate(x, x, emd="fast")
+    with pytest.raises(MdError, match=r"same \[P, 3\] points, got \[16, 3\] and \[8, 3\]"):
+        evaluate(x, x[:, :8])
+    with pytest.raises(MdError, match=r"got \[16, 2\] and \[16, 2\]"):
+        evaluate(x[..., :2], x[..., :2])
+    bad = x.clone()
+    bad[1, 3, 0] = torch.nan
+    for gen, ref in ((x, bad), (bad, x)):
+        with pytest.raises(MdError, match="^a cloud has NaN or infinite points$"):
+            evaluate(gen, ref)
+    with pytest.raises(MdError, match="EMD needs finite coordinates"):
+        emd_approx(x, bad)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5])
+def test_auction_of_tiny_matrices_is_a_near_least_permutation(n):
+    from scipy.optimize import linear_sum_assignment
+
+    g = torch.Generator().manual_seed(n)
+    # matrices of very different scales in one batch: each ends at its own increment
+    scale = 10.0 ** torch.linspace(-4, 3, 16, dtype=torch.float64)[:, None, None]
+    cost = torch.rand(16, n, n, generator=g, dtype=torch.float64) * scale
+    match = auction(cost)
+    assert match.shape == (16, n) and match.dtype == torch.int64
+    for c, m in zip(cost.numpy(), match.numpy(), strict=True):
+        assert sorted(m) == list(range(n))
+        rows, cols = linear_sum_assignment(c)
+        least = c[rows, cols].mean()
+        assert least <= c[np.arange(n), m].mean() <= least * (1 + EMD_TOLERANCE) + 1e-12
+
+
 def test_pairwise_emd_methods_agree_and_fill_symmetric_matrices():
     a, b = clouds(6, 3, 64, torch.float32), clouds(7, 2, 64, torch.float32)
     approx, exact = pairwise_emd(a, b), pairwise_emd(a, b, method="exact")
+    expected = [[emd_reference(x, y) for y in b.double().numpy()] for x in a.double().numpy()]
+    assert np.allclose(exact.numpy(), expected, rtol=1e-12, atol=0)
     assert torch.allclose(approx, exact, rtol=EMD_TOLERANCE, atol=1e-6)
     itself = pairwise_emd(a)
     assert torch.equal(itself, itself.T) and torch.equal(itself.diagonal(), torch.zeros(3))
-    with pytest.raises(MdError, match="same number of points"):
+    with pytest.raises(MdError, match="same number of points per shape, got 64 and 32"):
         pairwise_emd(a, b[:, :32])
+    with pytest.raises(MdError, match="unknown EMD method 'fast'; use approx or exact"):
+        pairwise_emd(a, b, method="fast")
 
 
 def test_identical_sets_are_fully_covered_at_distance_zero():
@@ -176,6 +250,28 @@ def test_jsd_of_a_set_with_itself_is_zero_and_of_disjoint_sets_ln_2():
     assert jsd(left, right) == pytest.approx(math.log(2), rel=1e-12)
 
 
+def nearest_grid_counts(points: np.ndarray, resolution: int) -> np.ndarray:
+    """[R, R, R] counts of points at their nearest grid point, by a search over each axis."""
+    axis = np.linspace(-0.5, 0.5, resolution)
+    cells = np.abs(points[..., None] - axis).argmin(-1).reshape(-1, 3)
+    counts = np.zeros((resolution,) * 3)
+    np.add.at(counts, tuple(cells.T), 1)
+    return counts
+
+
+@pytest.mark.parametrize("resolution", [5, JSD_RESOLUTION])
+def test_occupancy_and_jsd_equal_a_nearest_grid_point_search(resolution):
+    g = torch.Generator().manual_seed(resolution)
+    gen = torch.rand(3, 200, 3, generator=g, dtype=torch.float64) * 1.2 - 0.6
+    ref = torch.rand(2, 200, 3, generator=g, dtype=torch.float64) * 0.8 - 0.5
+    p, q = (nearest_grid_counts(x.numpy(), resolution) for x in (gen, ref))
+    assert np.array_equal(occupancy(gen, resolution).numpy(), p.flatten())  # x-major
+    p, q = p / p.sum(), q / q.sum()
+    m = (p + q) / 2
+    kl = [np.sum(a[a > 0] * np.log(a[a > 0] / m[a > 0])) for a in (p, q)]
+    assert jsd(gen, ref, resolution) == pytest.approx(0.5 * sum(kl), rel=1e-10)
+
+
 def test_occupancy_counts_each_point_at_its_nearest_grid_point():
     step = 1 / (JSD_RESOLUTION - 1)
     points = torch.tensor([[[-0.5, -0.5, -0.5], [-0.5 + 0.9 * step, -0.5, -0.5], [0.7, 0.5, 0.5]]])
@@ -188,7 +284,8 @@ def test_occupancy_counts_each_point_at_its_nearest_grid_point():
 @pytest.fixture
 def shape_folder(tmp_path):
     folder = tmp_path / "shapes"
-    save_mesh(trimesh.creation.box((4.0, 1.0, 2.0)), folder / "a_box.obj")
+    box = trimesh.creation.box((4.0, 1.0, 2.0)).apply_translation([3.0, -2.0, 1.0])
+    save_mesh(box, folder / "a_box.obj")
     save_mesh(trimesh.creation.icosphere(2, radius=3.0), folder / "nested" / "b_ball.ply")
     np.save(folder / "c_cloud.npy", np.random.default_rng(0).normal(size=(300, 3)) * 5 + 2)
     (folder / "notes.txt").write_text("not a shape")
@@ -228,6 +325,24 @@ def test_shape_errors_name_the_file(tmp_path):
     bad.write_text("this is not a mesh\n")
     with pytest.raises(MdError, match=r"bad\.obj"):
         load_shapes([bad], 64)
+    nan = tmp_path / "nan.npy"
+    np.save(nan, np.full((100, 3), np.nan))
+    with pytest.raises(MdError, match=r"nan\.npy: the cloud has NaN or infinite coordinates"):
+        load_shapes([nan], 64)
+    pickled = tmp_path / "pickled.npy"
+    np.save(pickled, np.array([{"points": 1}] * 100, dtype=object), allow_pickle=True)
+    with pytest.raises(MdError, match=r"pickled\.npy: unreadable \.npy file \(.*pickle"):
+        load_shapes([pickled], 64)
+    one_point = tmp_path / "one_point.npy"
+    np.save(one_point, np.ones((100, 3)))
+    with pytest.raises(MdError, match=r"one_point\.npy: all points coincide"):
+        load_shapes([one_point], 64)
+    truncated = tmp_path / "truncated.npy"
+    truncated.write_bytes(few.read_bytes()[:100])
+    with pytest.raises(MdError, match=r"truncated\.npy: unreadable \.npy file"):
+        load_shapes([truncated], 8)
+    with pytest.raises(MdError, match=r"few\.npy: not a folder"):
+        find_shapes(few)
     points_only = tmp_path / "points.obj"
     points_only.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
     with pytest.raises(MdError, match=r"points\.obj: .*(no faces|zero faces|point cloud)"):

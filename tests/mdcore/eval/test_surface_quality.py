@@ -83,6 +83,13 @@ def test_an_empty_mesh_scores_nothing():
     empty = Mesh(torch.zeros(0, 3, dtype=torch.float64), torch.zeros(0, 3, dtype=torch.int64))
     quality = surface_quality(empty, CUBE)
     assert (quality.chamfer, quality.normal_consistency, quality.f_score) == (np.inf, 0.0, 0.0)
+    assert quality.tau == pytest.approx(0.01 * np.sqrt(3))
+
+
+def test_the_default_threshold_is_a_share_of_the_reference_box_diagonal():
+    slab = mesh_of(trimesh.creation.box((4.0, 1.0, 2.0)))
+    quality = surface_quality(slab, slab, points=2000)
+    assert quality.tau == pytest.approx(0.01 * np.sqrt(16 + 1 + 4))
 
 
 def test_faces_inside_the_reference_solid_are_not_scored():

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
+import re
+
 import numpy as np
 import pytest
 import torch
 
+import mdcore
 from mdcore.errors import MdError
 from mdcore.records.manifest import Manifest
-from mdcore.records.record import RecordError, load_record
+from mdcore.records.record import RecordError, load_record, save_record
 from mdcore.train.data import BatchOrder, GridDataset
 from tests.mdcore.train.helpers import write_dataset
 
@@ -55,6 +59,32 @@ def test_records_of_two_grids_are_refused_naming_both(tmp_path):
     )
     with pytest.raises(MdError, match=r"shape0.safetensors is bcc-8 but big.safetensors is bcc-16"):
         GridDataset.load(tmp_path / "a")
+
+
+def test_records_of_two_deform_scales_are_refused_naming_both(tmp_path):
+    write_dataset(tmp_path, count=3)
+    record = load_record(tmp_path / "shape1.safetensors")
+    save_record(tmp_path / "shape1.safetensors", dataclasses.replace(record, deform_scale=2.0))
+    with pytest.raises(
+        MdError,
+        match=r"mix deform scales: shape0.safetensors has 1.0 but "
+        r"shape1.safetensors has 2.0; refit them with one --preset",
+    ):
+        GridDataset.load(tmp_path)
+
+
+def test_the_run_grid_must_match_the_records(tmp_path):
+    data = GridDataset.load(write_dataset(tmp_path, count=2))
+    assert len(data) == 2
+    bcc = mdcore.get("grid", "bcc")
+    data.check_grid(bcc(resolution=8))
+    message = f"records in {tmp_path} are bcc-8 but the checkpoint is bcc-16"
+    with pytest.raises(MdError, match=re.escape(message)):
+        data.check_grid(bcc(resolution=16), "the checkpoint")
+    # the same grid name with another vertex count: records from another md version
+    older = dataclasses.replace(data, x=data.x[:, :100])
+    with pytest.raises(MdError, match=r"hold 100 vertices but the grid bcc-8 built here has 126"):
+        older.check_grid(bcc(resolution=8))
 
 
 def test_every_epoch_reads_every_sample_once_in_a_seeded_order():

@@ -43,6 +43,44 @@ def test_state_round_trips_and_copies_into_a_model():
     assert not torch.equal(target.weight, source.weight)
 
 
+class Counted(nn.Linear):
+    """A layer with an integer buffer, which is not averaged."""
+
+    def __init__(self) -> None:
+        super().__init__(3, 1)
+        self.register_buffer("seen", torch.zeros((), dtype=torch.int64))
+
+
+def test_copying_leaves_the_integer_state_alone():
+    source, target = Counted(), Counted()
+    with torch.no_grad():
+        source.bias.fill_(0.0)
+    ema = EMA(source)
+    assert set(ema.weights) == {"weight", "bias"}
+    with torch.no_grad():
+        source.bias.fill_(2.0)
+        target.seen.fill_(7)
+    ema.update(source)
+    ema.copy_to(target)
+    assert target.bias.item() == pytest.approx(0.9 * 2.0)  # decay 1/10 at the first update
+    assert target.seen.item() == 7
+
+
+@pytest.mark.parametrize("decay", [-0.1, 1.0, 1.5])
+def test_a_decay_outside_zero_to_one_is_refused(decay):
+    with pytest.raises(MdError, match=rf"EMA decay must be in \[0, 1\), got {decay}"):
+        EMA(nn.Linear(2, 1), decay=decay)
+
+
+def test_decay_zero_follows_the_weights():
+    layer = nn.Linear(2, 1)
+    ema = EMA(layer, decay=0.0)
+    with torch.no_grad():
+        layer.weight.fill_(3.0)
+    ema.update(layer)
+    assert torch.equal(ema.weights["weight"], layer.weight)
+
+
 def test_loading_another_shape_names_the_tensor():
     ema = EMA(nn.Linear(3, 2))
     with pytest.raises(MdError, match=r"weight is \[2, 4\] in the file but \[2, 3\] here"):
