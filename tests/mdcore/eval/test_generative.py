@@ -41,12 +41,16 @@ def chamfer_reference(x: np.ndarray, y: np.ndarray) -> float:
     return d.min(1).mean() + d.min(0).mean()
 
 
-def emd_reference(x: np.ndarray, y: np.ndarray) -> float:
+def least_mean_cost(cost: np.ndarray) -> float:
+    """The mean cost of the least bijection of a square cost matrix (scipy's assignment)."""
     from scipy.optimize import linear_sum_assignment
 
-    cost = np.sqrt(((x[:, None, :] - y[None, :, :]) ** 2).sum(-1))
     rows, cols = linear_sum_assignment(cost)
     return cost[rows, cols].mean()
+
+
+def emd_reference(x: np.ndarray, y: np.ndarray) -> float:
+    return least_mean_cost(np.sqrt(((x[:, None, :] - y[None, :, :]) ** 2).sum(-1)))
 
 
 def metrics_reference(
@@ -180,8 +184,6 @@ def test_evaluate_refuses_sets_it_cannot_compare():
 
 @pytest.mark.parametrize("n", [1, 2, 3, 5])
 def test_auction_of_tiny_matrices_is_a_near_least_permutation(n):
-    from scipy.optimize import linear_sum_assignment
-
     g = torch.Generator().manual_seed(n)
     # matrices of very different scales in one batch: each ends at its own increment
     scale = 10.0 ** torch.linspace(-4, 3, 16, dtype=torch.float64)[:, None, None]
@@ -190,8 +192,7 @@ def test_auction_of_tiny_matrices_is_a_near_least_permutation(n):
     assert match.shape == (16, n) and match.dtype == torch.int64
     for c, m in zip(cost.numpy(), match.numpy(), strict=True):
         assert sorted(m) == list(range(n))
-        rows, cols = linear_sum_assignment(c)
-        least = c[rows, cols].mean()
+        least = least_mean_cost(c)
         assert least <= c[np.arange(n), m].mean() <= least * (1 + EMD_TOLERANCE) + 1e-12
 
 
@@ -310,39 +311,39 @@ def test_load_shapes_normalises_samples_and_subsamples(shape_folder):
     assert torch.allclose(whole, cloud)  # exactly P points: the cloud as it is
 
 
+#: .npy clouds load_shapes refuses (asked for 64 points): name -> (array, reason)
+NPY_REFUSALS = {
+    "few": (np.random.default_rng(0).random((10, 3)), "10 points, fewer than the 64"),
+    "flat": (np.zeros((100, 2)), r"expected a point cloud of shape \[N, 3\]"),
+    "nan": (np.full((100, 3), np.nan), "the cloud has NaN or infinite coordinates"),
+    "pickled": (np.array([{"points": 1}] * 100, dtype=object), r"unreadable \.npy file \(.*pickle"),
+    "one_point": (np.ones((100, 3)), "all points coincide"),
+}
+
+
+@pytest.mark.parametrize("name", NPY_REFUSALS)
+def test_a_refused_cloud_is_named_with_the_reason(tmp_path, name):
+    array, reason = NPY_REFUSALS[name]
+    path = tmp_path / f"{name}.npy"
+    np.save(path, array, allow_pickle=True)
+    with pytest.raises(MdError, match=rf"{name}\.npy: {reason}"):
+        load_shapes([path], 64)
+
+
 def test_shape_errors_name_the_file(tmp_path):
     with pytest.raises(MdError, match="no shapes"):
         find_shapes(tmp_path)
-    few = tmp_path / "few.npy"
-    np.save(few, np.random.default_rng(0).random((10, 3)))
-    with pytest.raises(MdError, match=r"few\.npy: 10 points, fewer than the 64"):
-        load_shapes([few], 64)
-    flat = tmp_path / "flat.npy"
-    np.save(flat, np.zeros((100, 2)))
-    with pytest.raises(MdError, match=r"flat\.npy: expected a point cloud of shape \[N, 3\]"):
-        load_shapes([flat], 64)
     bad = tmp_path / "bad.obj"
     bad.write_text("this is not a mesh\n")
     with pytest.raises(MdError, match=r"bad\.obj"):
         load_shapes([bad], 64)
-    nan = tmp_path / "nan.npy"
-    np.save(nan, np.full((100, 3), np.nan))
-    with pytest.raises(MdError, match=r"nan\.npy: the cloud has NaN or infinite coordinates"):
-        load_shapes([nan], 64)
-    pickled = tmp_path / "pickled.npy"
-    np.save(pickled, np.array([{"points": 1}] * 100, dtype=object), allow_pickle=True)
-    with pytest.raises(MdError, match=r"pickled\.npy: unreadable \.npy file \(.*pickle"):
-        load_shapes([pickled], 64)
-    one_point = tmp_path / "one_point.npy"
-    np.save(one_point, np.ones((100, 3)))
-    with pytest.raises(MdError, match=r"one_point\.npy: all points coincide"):
-        load_shapes([one_point], 64)
     truncated = tmp_path / "truncated.npy"
-    truncated.write_bytes(few.read_bytes()[:100])
+    np.save(truncated, np.random.default_rng(0).random((10, 3)))
+    truncated.write_bytes(truncated.read_bytes()[:100])
     with pytest.raises(MdError, match=r"truncated\.npy: unreadable \.npy file"):
         load_shapes([truncated], 8)
-    with pytest.raises(MdError, match=r"few\.npy: not a folder"):
-        find_shapes(few)
+    with pytest.raises(MdError, match=r"truncated\.npy: not a folder"):
+        find_shapes(truncated)
     points_only = tmp_path / "points.obj"
     points_only.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
     with pytest.raises(MdError, match=r"points\.obj: .*(no faces|zero faces|point cloud)"):
