@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import inspect
+import sys
 from pathlib import Path
 
 import pytest
@@ -64,14 +65,36 @@ def test_component_hook_points_to_existing_protocols(spec):
         assert name in protocols.__all__ and hasattr(protocols, name)
 
 
+def mutation_tool():
+    spec = importlib.util.spec_from_file_location("mutation_tool", REPO / "tools" / "mutation.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    return tool
+
+
 def test_the_mutation_run_names_only_files_that_exist(monkeypatch):
     """tools/mutation.py lists modules and tests by path; a rename (marching_tets.py became
     the plugin's registration and marching_tets_extractor.py its code) would drop them from
     the run without a word, so the tool refuses to start, and here the list is checked."""
-    spec = importlib.util.spec_from_file_location("mutation_tool", REPO / "tools" / "mutation.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = mutation_tool()
     assert tool.missing_paths() == []
     monkeypatch.setitem(tool.SCOPE, "md_plugins/extractors/gone.py", ["x_*"])
     monkeypatch.setattr(tool, "TESTS", [*tool.TESTS, "tests/test_gone.py"])
     assert tool.missing_paths() == ["md_plugins/extractors/gone.py", "tests/test_gone.py"]
+
+
+@pytest.mark.parametrize("timing", [None, "1860\n"], ids=["no run", "seconds alone"])
+def test_the_mutation_report_refuses_a_dir_without_a_finished_run(
+    tmp_path, monkeypatch, capsys, timing
+):
+    """`--report-only` on a folder that never finished a run, or on one of a run that wrote
+    its seconds without its worker count, says so in one line instead of a traceback."""
+    if timing is not None:
+        (tmp_path / "seconds").write_text(timing)
+    tool = mutation_tool()
+    monkeypatch.setattr(sys, "argv", ["mutation.py", "--report-only", "--dir", str(tmp_path)])
+    assert tool.main() == 2
+    assert capsys.readouterr().err == (
+        f"{tmp_path} holds no finished run of this tool; run it without --report-only\n"
+    )
+    assert not (tmp_path / "report.md").exists()

@@ -218,8 +218,16 @@ def main() -> int:
             print(f"mutmut run exited {done.returncode}", file=sys.stderr)
             return done.returncode
         (work / "seconds").write_text(f"{time.time() - began:.0f} {args.max_children}\n")
-    seconds, workers = (work / "seconds").read_text().split()
-    text = report(work, globs, float(seconds), int(workers))
+    timing = work / "seconds"
+    fields = timing.read_text().split() if timing.is_file() else []
+    if len(fields) != 2:
+        # a run of before 2026-12-20 wrote the seconds alone; its worker count is unknown
+        print(
+            f"{work} holds no finished run of this tool; run it without --report-only",
+            file=sys.stderr,
+        )
+        return 2
+    text = report(work, globs, float(fields[0]), int(fields[1]))
     (work / "report.md").write_text(text)
     print(text)
     return 0
