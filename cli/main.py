@@ -53,14 +53,40 @@ def out_of_memory(exc: BaseException) -> str | None:
     )
 
 
+class UsageLine(click.ClickException):
+    """A click usage error as one line, keeping click's exit code 2."""
+
+    exit_code = 2
+
+    @classmethod
+    def of(cls, exc: click.UsageError) -> UsageLine:
+        line = exc.format_message()
+        if exc.ctx is not None:
+            line += f" {exc.ctx.get_usage()} ('{exc.ctx.command_path} --help' says more)"
+        return cls(line)
+
+
 class MdGroup(click.Group):
     """Turns :class:`MdError` from any verb into one ``Error:`` line and exit code 1, an
-    allocation that failed into one line too, and Ctrl-C into one line and exit code 130
-    (128 + SIGINT, what shells report)."""
+    allocation that failed into one line too, a usage error into one line and exit code 2
+    (click's three), and Ctrl-C into one line and exit code 130 (128 + SIGINT, what shells
+    report)."""
+
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        try:
+            return super().parse_args(ctx, args)
+        except click.exceptions.NoArgsIsHelpError:
+            raise
+        except click.UsageError as exc:
+            raise UsageLine.of(exc) from None
 
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
+        except click.exceptions.NoArgsIsHelpError:
+            raise
+        except click.UsageError as exc:
+            raise UsageLine.of(exc) from None
         except MdError as exc:
             raise click.ClickException(str(exc)) from None
         except KeyboardInterrupt:

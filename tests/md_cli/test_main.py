@@ -116,6 +116,43 @@ def test_md_error_is_one_line_without_traceback():
 
 
 @pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (
+            ["fit", "--bogus"],
+            "No such option '--bogus'. Did you mean '--out'? "
+            "Usage: md fit [OPTIONS] INPUTS... ('md fit --help' says more)",
+        ),
+        (
+            ["train", "data", "--steps", "many"],
+            "Invalid value for '--steps': 'many' is not a valid integer range. "
+            "Usage: md train [OPTIONS] DATA ('md train --help' says more)",
+        ),
+        (
+            ["bench", "sample", "--bogus"],
+            "No such option '--bogus'. Usage: md bench sample [OPTIONS] "
+            "('md bench sample --help' says more)",
+        ),
+        (
+            ["--bogus"],
+            "No such option '--bogus'. Usage: md [OPTIONS] COMMAND [ARGS]... "
+            "('md --help' says more)",
+        ),
+    ],
+    ids=["verb", "value", "nested verb", "group"],
+)
+def test_a_usage_error_is_one_line_with_exit_code_2(args, expected):
+    result = CliRunner().invoke(build_cli(), args, prog_name="md")
+    assert (result.exit_code, result.output) == (2, f"Error: {expected}\n")
+
+
+def test_md_alone_still_shows_the_help():
+    result = CliRunner().invoke(build_cli(), [], prog_name="md")
+    assert result.output.startswith("Usage: md [OPTIONS] COMMAND [ARGS]...\n\n  meshdiffusion:")
+    assert "Commands:" in result.output and "Error" not in result.output
+
+
+@pytest.mark.parametrize(
     ("allocate", "expected"),
     [
         ("torch", "on the CPU (an allocation of 32,768.0 GiB)"),
