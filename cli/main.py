@@ -66,6 +66,18 @@ class UsageLine(click.ClickException):
         return cls(line)
 
 
+@contextmanager
+def _usage_as_one_line() -> Iterator[None]:
+    """Click's usage errors inside the block as :class:`UsageLine`; a group called without
+    arguments still shows its help (click raises that as a usage error too)."""
+    try:
+        yield
+    except click.exceptions.NoArgsIsHelpError:
+        raise
+    except click.UsageError as exc:
+        raise UsageLine.of(exc) from None
+
+
 class MdGroup(click.Group):
     """Turns :class:`MdError` from any verb into one ``Error:`` line and exit code 1, an
     allocation that failed into one line too, a usage error into one line and exit code 2
@@ -73,20 +85,13 @@ class MdGroup(click.Group):
     report)."""
 
     def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
-        try:
+        with _usage_as_one_line():  # md's own options: `md --bogus`
             return super().parse_args(ctx, args)
-        except click.exceptions.NoArgsIsHelpError:
-            raise
-        except click.UsageError as exc:
-            raise UsageLine.of(exc) from None
 
     def invoke(self, ctx: click.Context):
         try:
-            return super().invoke(ctx)
-        except click.exceptions.NoArgsIsHelpError:
-            raise
-        except click.UsageError as exc:
-            raise UsageLine.of(exc) from None
+            with _usage_as_one_line():  # the verbs', parsed here, nested groups' included
+                return super().invoke(ctx)
         except MdError as exc:
             raise click.ClickException(str(exc)) from None
         except KeyboardInterrupt:

@@ -146,9 +146,17 @@ def test_a_usage_error_is_one_line_with_exit_code_2(args, expected):
     assert (result.exit_code, result.output) == (2, f"Error: {expected}\n")
 
 
-def test_md_alone_still_shows_the_help():
-    result = CliRunner().invoke(build_cli(), [], prog_name="md")
-    assert result.output.startswith("Usage: md [OPTIONS] COMMAND [ARGS]...\n\n  meshdiffusion:")
+@pytest.mark.parametrize(
+    ("args", "start"),
+    [
+        ([], "Usage: md [OPTIONS] COMMAND [ARGS]...\n\n  meshdiffusion:"),
+        (["bench"], "Usage: md bench [OPTIONS] COMMAND [ARGS]...\n\n  Time a stage"),
+    ],
+    ids=["md", "nested group"],
+)
+def test_a_group_alone_still_shows_its_help(args, start):
+    result = CliRunner().invoke(build_cli(), args, prog_name="md")
+    assert result.output.startswith(start)
     assert "Commands:" in result.output and "Error" not in result.output
 
 
