@@ -1,12 +1,13 @@
 """``make mutation``: mutmut on md's numeric core, in a throw-away copy of the tree.
 
-By hand, not in CI: most of an hour (docs/testing.md keeps the last runs' times). The copy
-lays each import package out under its import name (``plugins/`` as ``md_plugins/`` and so
-on), so that mutmut's module names (taken from file paths) are the ones the code is imported
-as; nothing in the working tree is touched. Each mutant runs only the tests that reached its
-function (mutmut's stats run), fastest first, stopping at the first failure. The report
-(counts per module, every survivor's diff) is printed and written to ``<dir>/report.md``;
-docs/testing.md keeps the last one and says why each survivor is acceptable.
+By hand, not in CI: hours for the whole scope, minutes for one module's glob (docs/testing.md
+keeps the last runs' times). The copy lays each import package out under its import name
+(``plugins/`` as ``md_plugins/`` and so on), so that mutmut's module names (taken from file
+paths) are the ones the code is imported as; nothing in the working tree is touched. Each
+mutant runs only the tests that reached its function (mutmut's stats run), fastest first,
+stopping at the first failure. The report (counts per module, every survivor's diff) is
+printed and written to ``<dir>/report.md``; docs/testing.md keeps the last one and says why
+each survivor is acceptable.
 
     python tools/mutation.py [--dir build/mutation] [--max-children 1] [NAME_GLOB ...]
 """

@@ -86,6 +86,18 @@ def test_chamfer_is_symmetric_and_counts_both_directions():
     torch.testing.assert_close(batched, torch.tensor([expected, expected], dtype=torch.float64))
 
 
+def test_chamfer_uses_the_nearest_index_it_is_given():
+    # the fitter hands in a_to_b it already has; pairing every point of a with b[0] instead
+    # must show in the a -> b half, or the index would be looked up again and wasted
+    g = torch.Generator().manual_seed(3)
+    a, b = (torch.rand(40, 3, generator=g, dtype=torch.float64) for _ in range(2))
+    to_first = torch.zeros(40, dtype=torch.int64)
+    b_to_a = (b[:, None] - a[None]).square().sum(-1).min(1).values.mean()
+    expected = (a - b[0]).square().sum(-1).mean() + b_to_a
+    assert chamfer(a, b, to_first).item() == pytest.approx(expected.item(), rel=1e-12)
+    assert chamfer(a, b, nearest(a, b)).item() == pytest.approx(chamfer(a, b).item(), rel=1e-12)
+
+
 def test_winding_numbers_inside_outside_and_overlaps():
     verts, faces = sphere()
     points = torch.tensor([[0.0, 0.0, 0.0], [0.1, -0.1, 0.2], [0.4, 0.0, 0.0], [0.0, 0.5, 0.5]])
