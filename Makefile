@@ -27,7 +27,8 @@ test: lint
 	$(BIN)/python -m pytest -n auto --maxprocesses 4
 
 # Mutation testing of the numeric core (tools/mutation.py, docs/testing.md): by hand, never
-# part of test or CI, hours (a NAME_GLOB runs one part in minutes). mutmut goes into the venv on first use.
+# part of test or CI, hours (a NAME_GLOB runs one part in minutes). mutmut goes into the venv
+# on first use.
 MUTMUT := mutmut==3.10.0
 
 $(BIN)/mutmut: $(VENV)/.installed

@@ -91,11 +91,13 @@ def test_chamfer_uses_the_nearest_index_it_is_given():
     # must show in the a -> b half, or the index would be looked up again and wasted
     g = torch.Generator().manual_seed(3)
     a, b = (torch.rand(40, 3, generator=g, dtype=torch.float64) for _ in range(2))
+    squared = (a[:, None] - b[None]).square().sum(-1)  # [40 a, 40 b], brute force
+    b_to_a = squared.min(0).values.mean()
     to_first = torch.zeros(40, dtype=torch.int64)
-    b_to_a = (b[:, None] - a[None]).square().sum(-1).min(1).values.mean()
-    expected = (a - b[0]).square().sum(-1).mean() + b_to_a
+    expected = squared[:, 0].mean() + b_to_a
     assert chamfer(a, b, to_first).item() == pytest.approx(expected.item(), rel=1e-12)
-    assert chamfer(a, b, nearest(a, b)).item() == pytest.approx(chamfer(a, b).item(), rel=1e-12)
+    expected = squared.min(1).values.mean() + b_to_a
+    assert chamfer(a, b, nearest(a, b)).item() == pytest.approx(expected.item(), rel=1e-12)
 
 
 def test_winding_numbers_inside_outside_and_overlaps():
