@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from md_plugins.denoisers.channels_last import GroupNorm, cuda_channels_last, heads_to_volume
 from md_plugins.denoisers.layers import GRID_CHANNELS, TimestepEmbedding, check_inputs, zero_init
 from md_plugins.denoisers.unet3d import UNet3DConfig
 from mdcore.errors import MdError
@@ -32,10 +33,10 @@ class ResBlock(nn.Module):
 
     def __init__(self, c_in: int, c_out: int, emb_dim: int, cfg: UNet3DConfig) -> None:
         super().__init__()
-        self.norm1 = nn.GroupNorm(cfg.groups, c_in)
+        self.norm1 = GroupNorm(cfg.groups, c_in)
         self.conv1 = nn.Conv3d(c_in, c_out, 3, padding=1)
         self.emb = nn.Linear(emb_dim, c_out)
-        self.norm2 = nn.GroupNorm(cfg.groups, c_out)
+        self.norm2 = GroupNorm(cfg.groups, c_out)
         self.dropout = nn.Dropout(cfg.dropout)
         self.conv2 = nn.Conv3d(c_out, c_out, 3, padding=1)
         self.skip = nn.Identity() if c_in == c_out else nn.Conv3d(c_in, c_out, 1)
@@ -59,7 +60,7 @@ class SelfAttention(nn.Module):
                 f"attention runs; change num_heads or attn_resolutions"
             )
         self.heads = cfg.num_heads
-        self.norm = nn.GroupNorm(cfg.groups, channels)
+        self.norm = GroupNorm(cfg.groups, channels)
         self.qkv = nn.Conv3d(channels, 3 * channels, 1)
         self.proj = nn.Conv3d(channels, channels, 1)
 
@@ -73,7 +74,7 @@ class SelfAttention(nn.Module):
         tokens = self.qkv(self.norm(h)).flatten(2).transpose(1, 2).contiguous()
         heads = tokens.unflatten(2, (3, self.heads, c // self.heads)).permute(2, 0, 3, 1, 4)
         y = F.scaled_dot_product_attention(*heads.unbind(0))  # each [B, heads, N, C / heads]
-        return h + self.proj(y.transpose(-1, -2).reshape(h.shape))
+        return h + self.proj(heads_to_volume(y, h.shape, cuda_channels_last(h)))
 
 
 class Stage(nn.Module):
@@ -128,8 +129,10 @@ class UNet3D(nn.Module):
     #: oneDNN's 3-D convolutions are fastest so (1.5x per call for ``compact`` at R=32 on a
     #: 2-core CPU); cuDNN's were not (paper preset, R=64, H200: eager sampling 20% and
     #: training 7-10% slower than NCDHW; docs/benchmarks.md). Weights made channels-last
-    #: (``model.to(memory_format=torch.channels_last_3d)``, as sampling on CUDA does) take
-    #: the lattice channels-last on any device. The [B, V, 4] interface is alike either way.
+    #: (``model.to(memory_format=torch.channels_last_3d)``, as sampling and compiled training
+    #: on CUDA do) take the lattice channels-last on any device, and with it every
+    #: activation (:mod:`md_plugins.denoisers.channels_last`). The [B, V, 4] interface is
+    #: alike either way.
     channels_last: frozenset[str] = frozenset({"cpu"})
 
     def __init__(self, grid: TetGrid, config: UNet3DConfig | None = None) -> None:
@@ -157,7 +160,7 @@ class UNet3D(nn.Module):
         )
         self.decoder = _decoder(cfg, emb_dim, attend, skips)
         self.out = nn.Sequential(
-            nn.GroupNorm(cfg.groups, cfg.width),
+            GroupNorm(cfg.groups, cfg.width),
             nn.SiLU(),
             zero_init(nn.Conv3d(cfg.width, GRID_CHANNELS, 3, padding=1)),
         )

@@ -1,0 +1,73 @@
+"""The U-Net's GroupNorm and attention output for volumes that stay channels-last on CUDA.
+
+Compiled by inductor, ``nn.GroupNorm`` views a channels-last (NDHWC) volume as
+[B, groups, -1], which copies it channels-first: the SiLU and dropout after it then run
+channels-first, and the next convolution gets a second, strided copy (one fused kernel of 9.6
+ms in a paper-preset residual block's training step on an H100, which took 31.7 ms so against
+17.7 with :class:`GroupNorm`; docs/benchmarks.md). :class:`GroupNorm` computes the same
+function from per-channel moments, reductions over the cells with the channels innermost, so
+nothing changes layout; on any other input, and always on a CPU, it is ``nn.GroupNorm``, with
+the same parameters and state-dict keys.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def cuda_channels_last(x: torch.Tensor) -> bool:
+    """True for a 5-D CUDA tensor laid out NDHWC (and not also NCDHW, as 1-channel ones are)."""
+    return (
+        x.device.type == "cuda"
+        and x.dim() == 5
+        and x.is_contiguous(memory_format=torch.channels_last_3d)
+        and not x.is_contiguous()
+    )
+
+
+def group_norm_from_moments(
+    x: torch.Tensor, groups: int, weight: torch.Tensor, bias: torch.Tensor, eps: float
+) -> torch.Tensor:
+    """``F.group_norm`` computed from each channel's mean and variance over the cells.
+
+    A group's variance is the mean of its channels' variances plus the variance of their
+    means (all channels count the same cells), so nothing cancels as in E[x^2] - E[x]^2.
+    The arithmetic is float32 (float64 for a float64 input), as autocast runs GroupNorm.
+
+    :param x: [B, C, D, H, W]. :param weight: [C]. :param bias: [C].
+    :returns: [B, C, D, H, W] in that dtype and ``x``'s layout.
+    """
+    b, c = x.shape[:2]
+    xf = x.to(torch.promote_types(x.dtype, torch.float32))
+    var, mean = torch.var_mean(xf, dim=(2, 3, 4), correction=0)  # [B, C]
+    var, mean = var.view(b, groups, -1), mean.view(b, groups, -1)
+    group_mean = mean.mean(-1, keepdim=True)
+    group_var = var.mean(-1, keepdim=True) + (mean - group_mean).square().mean(-1, keepdim=True)
+    inv_std = torch.rsqrt(group_var + eps).expand(-1, -1, c // groups).reshape(b, c)
+    scale = inv_std * weight.to(xf.dtype)
+    shift = bias.to(xf.dtype) - group_mean.expand(-1, -1, c // groups).reshape(b, c) * scale
+    return xf * scale[:, :, None, None, None] + shift[:, :, None, None, None]
+
+
+class GroupNorm(nn.GroupNorm):
+    """``nn.GroupNorm`` that normalises a channels-last CUDA volume from per-channel moments
+    (:func:`group_norm_from_moments`); any other input goes to ``nn.GroupNorm``."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not (cuda_channels_last(x) and self.affine):
+            return super().forward(x)
+        return group_norm_from_moments(x, self.num_groups, self.weight, self.bias, self.eps)
+
+
+def heads_to_volume(y: torch.Tensor, shape: torch.Size, channels_last: bool) -> torch.Tensor:
+    """Attention output per head back as a volume, channel ``head * C/heads + i``.
+
+    :param y: [B, heads, N, C / heads], N the cells in D, H, W order.
+    :param shape: the volume's [B, C, D, H, W].
+    :param channels_last: lay the volume out NDHWC (a copy in token order) rather than NCDHW.
+    """
+    if not channels_last:
+        return y.transpose(-1, -2).reshape(shape)
+    b, c, d, h, w = shape
+    return y.transpose(1, 2).reshape(b, d, h, w, c).permute(0, 4, 1, 2, 3)
