@@ -89,10 +89,9 @@ def eps_predictor(model: torch.nn.Module, precision: str) -> Callable:
     autocast when asked, returning x's dtype.
 
     On CUDA the model's 5-D weights (3-D convolutions) are made channels-last, in place:
-    cuDNN runs them 15-25% faster so without autograd (the paper U-Net's compiled forward at
-    R=64, batch 16: 230 ms against 272 on an H200), where training's backward is slower so
-    (259 ms a step against 207; docs/benchmarks.md). Call it before the first step of a
-    compiled model, which traces the weights as they are then."""
+    cuDNN runs them 15-25% faster so (the paper U-Net's compiled forward at R=64, batch 16:
+    230 ms against 272 on an H200; docs/benchmarks.md), as compiled training does. Call it
+    before the first step of a compiled model, which traces the weights as they are then."""
     device_type = next(model.parameters()).device.type
     # every step has the same shapes: let cuDNN time its convolution algorithms once
     torch.backends.cudnn.benchmark = device_type == "cuda"

@@ -291,6 +291,10 @@ def _optimizer_state(
                 f"{where} does not match the model: {key} is {list(value.shape)} but "
                 f"{name} is {list(params[name].shape)}"
             )
+        if value.dim() > 0:  # laid out as its parameter (channels-last ones too): fused Adam
+            # steps weight and state as flat memory side by side, so mismatched strides would
+            # pair each weight with another entry's moments
+            value = torch.empty_like(params[name], dtype=value.dtype, device="cpu").copy_(value)
         state.setdefault(index[name], {})[entry] = value
     try:
         param_groups = [{**g, "params": [index[name] for name in g["params"]]} for g in groups]

@@ -114,6 +114,11 @@ class Trainer:
     :param schedule: the forward process.
     :param config: lr, warm-up, clipping, EMA decay, precision, compile, seed, shift, batch.
     :param info: this process among the torchrun processes (the default: the only one).
+    :param channels_last: make the model's 5-D weights channels-last (NDHWC), in place, so
+        the U-Net runs its lattice so; ``None``: when compiling on CUDA, where cuDNN's 3-D
+        convolutions then skip their layout transposes (the paper U-Net's compiled bf16 step
+        at R=64, batch 4, on an H100: 180.5 ms against 208.9 channels-first;
+        docs/benchmarks.md). Eager CUDA training stays channels-first (not measured so).
     """
 
     def __init__(
@@ -123,7 +128,12 @@ class Trainer:
         config: TrainConfig,
         device: torch.device,
         info: DistInfo | None = None,
+        channels_last: bool | None = None,
     ) -> None:
+        if channels_last is None:
+            channels_last = config.compile and device.type == "cuda"
+        if channels_last:
+            model.to(memory_format=torch.channels_last_3d)
         self.model = model
         self.schedule = schedule
         self.config = config

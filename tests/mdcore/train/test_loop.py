@@ -159,14 +159,26 @@ class Interrupt(Exception):
     pass
 
 
+class ChannelsLastTrainer(Trainer):
+    """The trainer with the weights channels-last, as compiled training on CUDA has them."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs, channels_last=True)
+
+
 @pytest.mark.parametrize(
-    "denoiser, preset", [("unet3d", "tiny"), ("gnn", "small")], ids=["unet3d", "gnn-dropout"]
+    "denoiser, preset, channels_last",
+    [("unet3d", "tiny", False), ("gnn", "small", False), ("unet3d", "tiny", True)],
+    ids=["unet3d", "gnn-dropout", "unet3d-channels-last"],
 )
 def test_resuming_an_interrupted_run_gives_the_uninterrupted_weights_bit_for_bit(
-    data, tmp_path, denoiser, preset
+    data, tmp_path, denoiser, preset, channels_last, monkeypatch
 ):
     # batch 3 of 4 records crosses epochs mid-batch; the warm-up spans the interruption; the
-    # gnn's small preset has dropout, whose masks must be redrawn alike too
+    # gnn's small preset has dropout, whose masks must be redrawn alike too; channels-last
+    # weights get their optimiser state back in their own layout
+    if channels_last:
+        monkeypatch.setattr("mdcore.train.loop.Trainer", ChannelsLastTrainer)
     options = {"steps": 7, "batch": 3, "warmup": 5, "checkpoint_every": 3, "log_every": 1}
     whole = tmp_path / "whole"
     train(data, whole, denoiser=denoiser, preset=preset, options=options)
@@ -182,6 +194,11 @@ def test_resuming_an_interrupted_run_gives_the_uninterrupted_weights_bit_for_bit
         session.train(on_step=stop_at_5)
     resumed = open_run(data, cut, resume=True)
     assert resumed.config.step == 3
+    model, optimizer = resumed.trainer.model, resumed.trainer.optimizer
+    for param in model.parameters():
+        assert all(v.stride() == param.stride() for v in optimizer.state[param].values() if v.dim())
+    if channels_last:
+        assert model.conv_in.weight.is_contiguous(memory_format=torch.channels_last_3d)
     resumed.train()
 
     assert_same_files(whole, cut)
