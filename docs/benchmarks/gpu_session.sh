@@ -15,7 +15,8 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 
 tests() {
   python3 -m pytest -q -p no:cacheprovider tests/md_plugins/extractors tests/md_plugins/renderers \
-      tests/mdcore/render tests/mdcore/diffusion -k "cuda or gpu" 2>&1 | tail -3
+      tests/md_plugins/denoisers tests/mdcore/render tests/mdcore/diffusion -k "cuda or gpu" \
+      2>&1 | tail -3
 }
 peak() {
   echo "## bf16 matrix rate (8192^3, median of 10)"
@@ -52,12 +53,23 @@ tuned_train() {  # the compiled step with every cuDNN algorithm timed, then with
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
       --only "train compiled NCDHW" --inductor coordinate_descent_tuning=True
 }
-ndhwc_code() {  # the channels-last compiled step's generated kernels, for the one that takes
-                # 42 ms against its channels-first twin's 3.5 (docs/benchmarks.md, 2026-12-20):
-                # its indexing says which access is strided; gzipped into $OUT
+blocks() {  # one residual stage and one attention stage of the paper U-Net, compiled forward
+            # and backward: channels-first, channels-last with nn.GroupNorm, and channels-last
+            # with md's (plugins/denoisers/channels_last.py); then where the channels-last
+            # residual stage's GPU time goes, either way
+  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
+      --only block "profile block"
+}
+ndhwc_code() {  # the generated kernels of the channels-last residual stage with nn.GroupNorm
+                # (its fused kernel that copies channels-first, docs/benchmarks.md), gzipped
+                # into $OUT
   TORCH_LOGS=output_code python3 docs/benchmarks/speed_probe.py --res 64 --preset paper \
-      --device cuda --only "train compiled NDHWC" 2>&1 | gzip > "${OUT:-/tmp}/ndhwc_output_code.txt.gz"
-  zcat "${OUT:-/tmp}/ndhwc_output_code.txt.gz" | grep -E '^train compiled' || true
+      --device cuda --only "block res NDHWC torch norm" 2>&1 | gzip > "${OUT:-/tmp}/ndhwc_output_code.txt.gz"
+  zcat "${OUT:-/tmp}/ndhwc_output_code.txt.gz" | grep -E '^block res' || true
+}
+baseline_train() {  # the compiled step channels-first, as md trained on CUDA until 2026-12-21
+  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
+      --only "train compiled NCDHW"
 }
 profile() {  # where the GPU time of a compiled training step (either layout) and forward goes
   python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only profile

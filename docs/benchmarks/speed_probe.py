@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import ast
 import time
+import types
 from collections.abc import Callable
 
 import torch
@@ -26,6 +27,9 @@ import torch.nn.functional as F
 
 from md_cli.bench.table import median_ms
 from md_cli.bench.train import random_grids
+from md_plugins.denoisers.channels_last import GroupNorm
+from md_plugins.denoisers.unet3d import UNet3DConfig
+from md_plugins.denoisers.unet3d_network import Stage
 from mdcore import registry
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.train.config import TrainConfig
@@ -154,7 +158,7 @@ def train_call(
     if slices:
         use_slices(model, slices)
     config = TrainConfig(batch=args.train_batch, precision=precision, compile=compiled)
-    trainer = Trainer(model, NoiseSchedule(), config, device)
+    trainer = Trainer(model, NoiseSchedule(), config, device, channels_last=layout == "NDHWC")
     x = random_grids(args.train_batch, grid.num_verts, device)
     steps = iter(range(10_000))
     return lambda: trainer.step(x, next(steps))
@@ -163,6 +167,48 @@ def train_call(
 def train_ms(args, precision: str, layout: str, compiled: bool, device, slices=None) -> float:
     call = train_call(args, precision, layout, compiled, device, slices)
     return median_ms(call, device, 4, args.repeats)
+
+
+def use_torch_norm(module: torch.nn.Module) -> None:
+    """Every GroupNorm of ``module`` runs ``nn.GroupNorm``'s forward, not the channels-last
+    one of :mod:`md_plugins.denoisers.channels_last`."""
+    for m in module.modules():
+        if isinstance(m, GroupNorm):
+            m.forward = types.MethodType(torch.nn.GroupNorm.forward, m)
+
+
+def block_call(args, kind: str, layout: str, device, torch_norm: bool = False):
+    """A compiled forward and backward (training mode, bf16 autocast) of one stage of the
+    U-Net at batch --train-batch: ``res``, a residual block of the finest level, or
+    ``attn``, a residual block and attention at the first attention size; ``torch_norm``:
+    with ``nn.GroupNorm`` (:func:`use_torch_norm`)."""
+    cfg = UNet3DConfig.preset(args.preset)
+    padded = cfg.padded_resolution(args.res)
+    sizes = [padded // 2**i for i in range(len(cfg.channel_mult))]
+    level = (
+        0 if kind == "res" else next(i for i, s in enumerate(sizes) if s in cfg.attn_resolutions)
+    )
+    c, size = cfg.level_channels()[level], sizes[level]
+    stage = Stage(c, c, 4 * cfg.width, kind == "attn", cfg).to(device)
+    if torch_norm:
+        use_torch_norm(stage)
+    h = torch.randn(args.train_batch, c, size, size, size, device=device, dtype=torch.bfloat16)
+    if layout == "NDHWC":
+        stage, h = stage.to(memory_format=CL), h.contiguous(memory_format=CL)
+    h.requires_grad_()
+    emb = torch.randn(args.train_batch, 4 * cfg.width, device=device)
+    run = torch.compile(stage)
+
+    def call():
+        with torch.autocast(device.type, torch.bfloat16):
+            out = run(h, emb)
+        out.float().square().mean().backward()
+
+    return call
+
+
+def block_ms(args, kind: str, layout: str, device, torch_norm: bool = False) -> float:
+    return median_ms(block_call(args, kind, layout, device, torch_norm), device, 3, args.repeats)
 
 
 #: kernel-name fragments by kind, first match wins (cuDNN/CUTLASS names vary by card)
@@ -268,6 +314,18 @@ def main() -> None:
         "train compiled NDHWC": lambda: train_ms(args, "bf16", "NDHWC", True, device),
         "train compiled 2Din": lambda: train_ms(args, "bf16", "NDHWC", True, device, "2Din"),
         "train compiled 2Dout": lambda: train_ms(args, "bf16", "NDHWC", True, device, "2Dout"),
+        "block res NCDHW": lambda: block_ms(args, "res", "NCDHW", device),
+        "block res NDHWC torch norm": lambda: block_ms(args, "res", "NDHWC", device, True),
+        "block res NDHWC": lambda: block_ms(args, "res", "NDHWC", device),
+        "block attn NCDHW": lambda: block_ms(args, "attn", "NCDHW", device),
+        "block attn NDHWC torch norm": lambda: block_ms(args, "attn", "NDHWC", device, True),
+        "block attn NDHWC": lambda: block_ms(args, "attn", "NDHWC", device),
+        "profile block res NDHWC torch norm": lambda: breakdown(
+            block_call(args, "res", "NDHWC", device, True), device
+        ),
+        "profile block res NDHWC": lambda: breakdown(
+            block_call(args, "res", "NDHWC", device), device
+        ),
         "profile train compiled NCDHW": lambda: breakdown(
             train_call(args, "bf16", "NCDHW", True, device), device
         ),
