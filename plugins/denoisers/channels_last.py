@@ -33,13 +33,15 @@ def group_norm_from_moments(
 
     A group's variance is the mean of its channels' variances plus the variance of their
     means (all channels count the same cells), so nothing cancels as in E[x^2] - E[x]^2.
-    The arithmetic is float32 (float64 for a float64 input), as autocast runs GroupNorm.
+    The arithmetic is float32 or wider, as autocast runs GroupNorm.
 
     :param x: [B, C, D, H, W]. :param weight: [C]. :param bias: [C].
-    :returns: [B, C, D, H, W] in that dtype and ``x``'s layout.
+    :returns: [B, C, D, H, W] in ``x``'s layout and the dtype ``F.group_norm`` gives: float32
+        for a bf16 ``x`` with float32 weights (under autocast), else ``x``'s.
     """
     b, c = x.shape[:2]
-    xf = x.to(torch.promote_types(x.dtype, torch.float32))
+    dtype = torch.promote_types(x.dtype, weight.dtype)
+    xf = x.to(torch.promote_types(dtype, torch.float32))
     var, mean = torch.var_mean(xf, dim=(2, 3, 4), correction=0)  # [B, C]
     var, mean = var.view(b, groups, -1), mean.view(b, groups, -1)
     group_mean = mean.mean(-1, keepdim=True)
@@ -47,7 +49,7 @@ def group_norm_from_moments(
     inv_std = torch.rsqrt(group_var + eps).expand(-1, -1, c // groups).reshape(b, c)
     scale = inv_std * weight.to(xf.dtype)
     shift = bias.to(xf.dtype) - group_mean.expand(-1, -1, c // groups).reshape(b, c) * scale
-    return xf * scale[:, :, None, None, None] + shift[:, :, None, None, None]
+    return (xf * scale[:, :, None, None, None] + shift[:, :, None, None, None]).to(dtype)
 
 
 class GroupNorm(nn.GroupNorm):

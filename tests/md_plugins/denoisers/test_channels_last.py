@@ -71,6 +71,20 @@ def test_group_norm_from_moments_is_group_norm_in_value_and_gradient(dtype):
         assert torch.allclose(got.float(), want, **tolerance)
 
 
+def test_group_norm_from_moments_gives_group_norms_dtype():
+    x = volume((2, 8, 3, 3, 3), dtype=torch.bfloat16)
+    weight, bias = torch.ones(8), torch.zeros(8)
+    assert cl.group_norm_from_moments(x, 4, weight, bias, 1e-5).dtype == torch.float32
+    half = (weight.bfloat16(), bias.bfloat16())
+    out = cl.group_norm_from_moments(x, 4, *half, 1e-5)  # bf16 weights, no autocast
+    assert out.dtype == torch.bfloat16
+    assert torch.allclose(out.float(), F.group_norm(x, 4, *half, 1e-5).float(), atol=2e-2)
+    x64 = volume((2, 8, 3, 3, 3), dtype=torch.float64)
+    got = cl.group_norm_from_moments(x64, 4, weight.double(), bias.double(), 1e-5)
+    assert got.dtype == torch.float64
+    assert torch.allclose(got, F.group_norm(x64, 4, weight.double(), bias.double(), 1e-5))
+
+
 def test_heads_to_volume_puts_head_h_channel_i_at_channel_h_times_width_plus_i():
     b, heads, width, d = 2, 3, 4, 3
     y = torch.randn(b, heads, d**3, width)
