@@ -183,8 +183,7 @@ def block_call(args, kind: str, layout: str, device, torch_norm: bool = False):
     ``attn``, a residual block and attention at the first attention size; ``torch_norm``:
     with ``nn.GroupNorm`` (:func:`use_torch_norm`)."""
     cfg = UNet3DConfig.preset(args.preset)
-    padded = cfg.padded_resolution(args.res)
-    sizes = [padded // 2**i for i in range(len(cfg.channel_mult))]
+    sizes = cfg.level_sizes(args.res)
     level = (
         0 if kind == "res" else next(i for i, s in enumerate(sizes) if s in cfg.attn_resolutions)
     )

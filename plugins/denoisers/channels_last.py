@@ -16,14 +16,18 @@ import torch
 from torch import nn
 
 
-def cuda_channels_last(x: torch.Tensor) -> bool:
-    """True for a 5-D CUDA tensor laid out NDHWC (and not also NCDHW, as 1-channel ones are)."""
+def is_ndhwc(x: torch.Tensor) -> bool:
+    """True for a 5-D tensor laid out NDHWC (and not also NCDHW, as 1-channel ones are)."""
     return (
-        x.device.type == "cuda"
-        and x.dim() == 5
+        x.dim() == 5
         and x.is_contiguous(memory_format=torch.channels_last_3d)
         and not x.is_contiguous()
     )
+
+
+def cuda_channels_last(x: torch.Tensor) -> bool:
+    """True for a CUDA tensor that :func:`is_ndhwc`."""
+    return x.device.type == "cuda" and is_ndhwc(x)
 
 
 def group_norm_from_moments(
@@ -46,10 +50,10 @@ def group_norm_from_moments(
     var, mean = var.view(b, groups, -1), mean.view(b, groups, -1)
     group_mean = mean.mean(-1, keepdim=True)
     group_var = var.mean(-1, keepdim=True) + (mean - group_mean).square().mean(-1, keepdim=True)
-    inv_std = torch.rsqrt(group_var + eps).expand(-1, -1, c // groups).reshape(b, c)
-    scale = inv_std * weight.to(xf.dtype)
-    shift = bias.to(xf.dtype) - group_mean.expand(-1, -1, c // groups).reshape(b, c) * scale
-    return (xf * scale[:, :, None, None, None] + shift[:, :, None, None, None]).to(dtype)
+    scale = torch.rsqrt(group_var + eps) * weight.to(xf.dtype).view(groups, -1)  # [B, G, C/G]
+    shift = bias.to(xf.dtype).view(groups, -1) - group_mean * scale
+    scale, shift = scale.reshape(b, c, 1, 1, 1), shift.reshape(b, c, 1, 1, 1)
+    return (xf * scale + shift).to(dtype)
 
 
 class GroupNorm(nn.GroupNorm):

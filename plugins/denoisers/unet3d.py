@@ -82,6 +82,11 @@ class UNet3DConfig(DenoiserConfig):
         step = 2 ** (len(self.channel_mult) - 1)
         return -(-resolution // step) * step
 
+    def level_sizes(self, resolution: int) -> list[int]:
+        """The lattice size of each level at grid size ``resolution``, finest first."""
+        padded = self.padded_resolution(resolution)
+        return [padded // 2**i for i in range(len(self.channel_mult))]
+
 
 @hookimpl
 def md_register_denoisers(register) -> None:

@@ -140,10 +140,8 @@ class UNet3D(nn.Module):
         cfg = UNet3DConfig.resolve(config)
         self.grid = grid
         self.config = cfg
-        padded = cfg.padded_resolution(grid.resolution)
-        self.pad = padded - grid.resolution
-        sizes = [padded // 2**i for i in range(len(cfg.channel_mult))]
-        attend = [size in cfg.attn_resolutions for size in sizes]
+        self.pad = cfg.padded_resolution(grid.resolution) - grid.resolution
+        attend = [size in cfg.attn_resolutions for size in cfg.level_sizes(grid.resolution)]
         emb_dim = 4 * cfg.width
         # on the default device, so that `with torch.device(...)` builds the whole network there
         device = torch.get_default_device()

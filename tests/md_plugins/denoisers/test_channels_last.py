@@ -29,11 +29,6 @@ def volume(shape, seed=0, dtype=torch.float32):
     return x.to(dtype).contiguous(memory_format=CL)
 
 
-def any_channels_last(x: torch.Tensor) -> bool:
-    """:func:`cl.cuda_channels_last` without the device test, to take its paths on a CPU."""
-    return x.dim() == 5 and x.is_contiguous(memory_format=CL) and not x.is_contiguous()
-
-
 def counted_moments(monkeypatch) -> list[int]:
     """Counts the calls of :func:`cl.group_norm_from_moments` from here on."""
     calls = []
@@ -101,7 +96,9 @@ def test_the_group_norm_is_torchs_on_a_cpu_with_torchs_state_dict():
     x = volume((2, 8, 4, 4, 4))
     norm, ref = cl.GroupNorm(4, 8), nn.GroupNorm(4, 8)
     assert list(norm.state_dict()) == list(ref.state_dict())
-    assert not cl.cuda_channels_last(x)
+    assert cl.is_ndhwc(x) and not cl.cuda_channels_last(x)
+    assert not cl.is_ndhwc(x.contiguous())
+    assert not cl.is_ndhwc(torch.zeros(2, 1, 4, 4, 4).contiguous(memory_format=CL))  # both
     assert torch.equal(norm(x), ref(x))
 
 
@@ -118,8 +115,9 @@ def test_the_unet_computes_the_same_through_the_channels_last_paths(monkeypatch)
     calls = counted_moments(monkeypatch)
     with torch.no_grad():
         expected = model(x, t)
-        monkeypatch.setattr(cl, "cuda_channels_last", any_channels_last)
-        monkeypatch.setattr(network, "cuda_channels_last", any_channels_last)
+        # the CUDA paths without the device test
+        monkeypatch.setattr(cl, "cuda_channels_last", cl.is_ndhwc)
+        monkeypatch.setattr(network, "cuda_channels_last", cl.is_ndhwc)
         got = model(x, t)
     assert len(calls) == norms(model)
     assert torch.allclose(got, expected, atol=1e-5)
