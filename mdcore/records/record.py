@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -97,9 +98,20 @@ def save_record(path: str | Path, record: GridRecord) -> FileDigest:
         "deform_scale": repr(float(record.deform_scale)),
         "metadata": json.dumps(record.metadata, sort_keys=True),
     }
-    data = save(tensors, metadata=metadata)
+    data = canonical_header(save(tensors, metadata=metadata))
     atomic_write_bytes(path, data)
     return FileDigest.of_bytes(data)
+
+
+def canonical_header(data: bytes) -> bytes:
+    """A safetensors file's bytes with its JSON header's keys sorted: safetensors writes the
+    metadata in hash-map order, which changes from run to run, so the same record would not
+    be the same bytes (or digest) twice. The header stays padded to 8 bytes, as the format
+    requires of the data offset."""
+    (length,) = struct.unpack("<Q", data[:8])
+    header = json.dumps(json.loads(data[8 : 8 + length]), sort_keys=True, separators=(",", ":"))
+    encoded = header.encode() + b" " * (-len(header.encode()) % 8)
+    return struct.pack("<Q", len(encoded)) + encoded + data[8 + length :]
 
 
 def _state_problem(sdf: torch.Tensor, deform: torch.Tensor, deform_scale: float) -> str | None:

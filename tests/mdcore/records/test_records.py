@@ -47,6 +47,17 @@ def good_tensors() -> dict:
     return {"sdf": torch.ones(V8, dtype=torch.int8), "deform": torch.zeros(V8, 3).half()}
 
 
+def test_the_same_record_is_the_same_bytes_every_time(tmp_path):
+    # safetensors writes its header's metadata in hash-map order, new for each call
+    paths = [tmp_path / f"r{i}.safetensors" for i in range(6)]
+    digests = {save_record(path, ball()) for path in paths}
+    assert len(digests) == 1
+    assert len({path.read_bytes() for path in paths}) == 1
+    loaded = load_record(paths[0])
+    assert loaded.metadata == {"source": "a.obj", "chamfer": 1e-4}
+    assert torch.equal(loaded.sdf, ball().sdf)
+
+
 def test_binary_sdf_stored_as_int8_and_round_trips(tmp_path):
     sdf = torch.where(torch.rand(V8) > 0.5, 1.0, -1.0)
     deform = torch.rand(V8, 3) * 2 - 1
