@@ -151,9 +151,9 @@ class OnnxModel:
         options: dict[str, Any] | None = None,
         progress: Callable[[], Any] | None = None,
     ) -> np.ndarray:
-        """Grid states [n, V, 4] (SDFs ±1); sample i starts from seed ``seed + i``, and each
-        batch's stochastic draws come from a generator seeded by its first sample's seed, as
-        in ``md sample``. ``progress`` is called after every denoiser step."""
+        """Grid states [n, V, 4] (SDFs ±1); sample i starts from and draws from seed
+        ``seed + i``, whatever its batch, as in ``md sample``. ``progress`` is called after
+        every denoiser step."""
         if n < 1 or steps < 1 or batch < 1:
             raise InputError(f"n, steps and batch must be at least 1; got {n}, {steps}, {batch}")
         step_fn = self.registry.get("sampler", sampler)(self.schedule, **(options or {}))
@@ -161,15 +161,14 @@ class OnnxModel:
         states = []
         for start in range(0, n, batch):
             seeds = [seed + i for i in range(start, min(n, start + batch))]
-            x_T, x_R = seeded_noise(seeds, self.grid.num_verts)
-            generator = np.random.default_rng(seeds[0])
+            x_T, x_R, streams = seeded_noise(seeds, self.grid.num_verts)
             states.append(
                 sample_grids(
                     self.predict_eps,
                     step_fn,
                     x_T,
                     refine_noise=x_R if refine else None,
-                    generator=generator,
+                    generator=streams,
                     progress=progress,
                 )
             )

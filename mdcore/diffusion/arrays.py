@@ -74,14 +74,42 @@ def _on_device(table: np.ndarray, dtype: Any, device: Any) -> Any:
     return found[1]
 
 
+class SampleStreams:
+    """One numpy random stream per sample of a batch [B, ...]: row i of every draw comes from
+    stream i. What a sample draws then depends on its own stream alone, not on the batch it
+    runs in, nor on whether numpy or torch (on any device) holds the batch.
+
+    :param streams: B generators, one per row.
+    """
+
+    def __init__(self, streams: Sequence[np.random.Generator]) -> None:
+        self.streams = list(streams)
+
+    def __len__(self) -> int:
+        return len(self.streams)
+
+    def standard_normal(self, shape: tuple[int, ...], like: Array) -> Array:
+        """A draw of ``shape`` ([B, ...]) with ``like``'s kind, dtype and device."""
+        if not shape or shape[0] != len(self.streams):
+            raise MdError(
+                f"a draw of shape {list(shape)} for {len(self.streams)} sample streams: the "
+                "first dimension must be the batch, one row per stream"
+            )
+        rows = np.stack([stream.standard_normal(shape[1:]) for stream in self.streams])
+        return as_values(rows, like)
+
+
 def standard_normal(shape: Sequence[int], like: Array, generator: Any = None) -> Array:
     """A standard-normal draw of ``shape`` with ``like``'s kind, dtype and device.
 
-    :param generator: a ``numpy.random.Generator`` for numpy, a ``torch.Generator`` (on
-        ``like``'s device) for torch; None draws from the library's global RNG. Numpy draws
-        are made in float64 and then cast, so a seed gives the same numbers for any dtype.
+    :param generator: :class:`SampleStreams` (one numpy stream per row, for numpy and torch
+        alike), a ``numpy.random.Generator`` for numpy, a ``torch.Generator`` (on ``like``'s
+        device) for torch; None draws from the library's global RNG. Numpy draws are made in
+        float64 and then cast, so a seed gives the same numbers for any dtype.
     """
     shape = tuple(int(n) for n in shape)
+    if isinstance(generator, SampleStreams):
+        return generator.standard_normal(shape, like)
     if is_torch(like):
         if generator is not None and not is_torch(generator):
             raise MdError(

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from mdcore.diffusion.arrays import Array, as_mask, as_values, where
+from mdcore.diffusion.arrays import Array, SampleStreams, as_mask, as_values, where
 from mdcore.diffusion.loop import PredictEps, generate
 from mdcore.diffusion.sampler import Sampler
 from mdcore.geometry.cleanup import CleanupConfig, postprocess
@@ -38,20 +38,24 @@ def round_sdf(x: Array) -> Array:
 MAX_SEED = 2**32 - 1
 
 
-def seeded_noise(seeds: Sequence[int], num_verts: int) -> tuple[np.ndarray, np.ndarray]:
-    """The two starting noises of each sample, float32 [B, V, 4] each: x_T of the first pass
-    and that of the refinement pass, drawn from ``numpy.random.default_rng(seed)`` per sample.
+def seeded_noise(
+    seeds: Sequence[int], num_verts: int
+) -> tuple[np.ndarray, np.ndarray, SampleStreams]:
+    """The two starting noises of each sample, float32 [B, V, 4] each (x_T of the first pass
+    and that of the refinement pass), and the streams of every later draw: sample i's are all
+    drawn from ``numpy.random.default_rng(seeds[i])``, in that order.
 
-    Both the torch pipeline and the torch-free runtime start from these, so a sample depends
-    only on its seed (not on its batch, device or framework), and a deterministic sampler
-    gives the same shape in both.
+    Both the torch pipeline and the torch-free runtime start from these and draw from the
+    streams, so a sample depends only on its seed (not on its batch, device or framework).
     """
-    first, second = [], []
-    for seed in seeds:
-        rng = np.random.default_rng(seed)
-        first.append(rng.standard_normal((num_verts, 4)))
-        second.append(rng.standard_normal((num_verts, 4)))
-    return np.stack(first).astype(np.float32), np.stack(second).astype(np.float32)
+    streams = [np.random.default_rng(seed) for seed in seeds]
+    first = [stream.standard_normal((num_verts, 4)) for stream in streams]
+    second = [stream.standard_normal((num_verts, 4)) for stream in streams]
+    return (
+        np.stack(first).astype(np.float32),
+        np.stack(second).astype(np.float32),
+        SampleStreams(streams),
+    )
 
 
 def sample_grids(

@@ -40,7 +40,7 @@ def frame_noises(
     each; the end frames hold the seeds' own noises exactly."""
     if len(seeds) != 2 or frames < 2:
         raise MdError("an interpolation needs two seeds and at least 2 frames")
-    (a_T, b_T), (a_R, b_R) = seeded_noise(seeds, num_verts)
+    (a_T, b_T), (a_R, b_R), _ = seeded_noise(seeds, num_verts)
     weights = np.linspace(0.0, 1.0, frames)
     x_T = np.stack([slerp(a_T, b_T, float(w)) for w in weights])
     x_R = np.stack([slerp(a_R, b_R, float(w)) for w in weights])
@@ -64,7 +64,7 @@ def interpolate(
     frame is a smooth function of its noise.
 
     Each frame runs alone, and refinement's replacement noise (its one random draw) comes
-    from the nearer end's seed, so the end frames are exactly ``md sample``'s shapes of the
+    from the nearer end's seed's stream, so the end frames are exactly ``md sample``'s shapes of the
     two seeds.
     """
     config = replace(config, sampler="ddim", options=(("eta", 0.0),))
@@ -73,9 +73,9 @@ def interpolate(
     result = []
     for index, weight in enumerate(weights):
         began = time.perf_counter()
-        seed = seeds[0] if weight < 0.5 else seeds[1]
+        _, _, streams = seeded_noise([seeds[0] if weight < 0.5 else seeds[1]], grid.num_verts)
         x, (mesh,) = pipeline.run(
-            x_T[index : index + 1], x_R[index : index + 1], seed, on_step=on_step
+            x_T[index : index + 1], x_R[index : index + 1], streams, on_step=on_step
         )
         result.append(Frame(index, float(weight), x[0], mesh, time.perf_counter() - began))
     return result

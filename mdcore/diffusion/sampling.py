@@ -2,7 +2,7 @@
 
 The arithmetic is :mod:`mdcore.diffusion.generation`'s (shared with the torch-free runtime);
 this module adds the torch side: the denoiser under ``no_grad`` (bf16 autocast if asked),
-seeded generators, the registered extractor, and per-sample bookkeeping.
+the registered extractor, and per-sample bookkeeping.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from mdcore import registry
+from mdcore.diffusion.arrays import SampleStreams
 from mdcore.diffusion.denoiser import check_precision
 from mdcore.diffusion.generation import grids_to_meshes, sample_grids, seeded_noise
 from mdcore.diffusion.schedule import NoiseSchedule
@@ -158,15 +159,14 @@ class Pipeline:
         self,
         x_T: np.ndarray,
         x_R: np.ndarray,
-        seed: int,
+        streams: SampleStreams,
         *,
         condition: Condition | None = None,
         on_step: Callable[[], Any] | None = None,
     ) -> tuple[torch.Tensor, list[Mesh]]:
         """Grid states [B, V, 4] (on the CPU, SDFs ±1) and their meshes, from the noises
-        ``x_T`` and ``x_R`` [B, V, 4] (float32) of the two passes; ``seed`` seeds the
-        generator of every stochastic draw."""
-        generator = torch.Generator(self.device).manual_seed(seed)
+        ``x_T`` and ``x_R`` [B, V, 4] (float32) of the two passes; ``streams`` feed every
+        stochastic draw, row by row."""
         x_T, x_R = (torch.from_numpy(a).to(self.device) for a in (x_T, x_R))
         held = {} if condition is None else condition.arguments(len(x_T), self.device)
         with torch.no_grad():
@@ -175,7 +175,7 @@ class Pipeline:
                 self.sampler,
                 x_T,
                 refine_noise=x_R if self.config.refine else None,
-                generator=generator,
+                generator=streams,
                 progress=on_step,
                 **held,
             )
@@ -202,8 +202,8 @@ def sample(
     on_step: Callable[[], Any] | None = None,
 ) -> list[Sample]:
     """``n`` samples in batches of ``config.batch``; sample i starts from the noises of seed
-    ``config.seed + i`` (:func:`~mdcore.diffusion.generation.seeded_noise`), and each batch's
-    stochastic draws come from a generator seeded by its first sample's seed. A
+    ``config.seed + i`` and draws from that seed's stream
+    (:func:`~mdcore.diffusion.generation.seeded_noise`), whatever its batch. A
     ``condition`` holds the same known entries in every sample (shape completion)."""
     pipeline = Pipeline(model, grid, schedule, config, deform_scale=deform_scale, device=device)
     samples: list[Sample] = []
@@ -211,7 +211,7 @@ def sample(
         seeds = [config.seed + i for i in range(start, min(n, start + config.batch))]
         began = time.perf_counter()
         x, meshes = pipeline.run(
-            *seeded_noise(seeds, grid.num_verts), seeds[0], condition=condition, on_step=on_step
+            *seeded_noise(seeds, grid.num_verts), condition=condition, on_step=on_step
         )
         seconds = (time.perf_counter() - began) / len(seeds)
         for i, (seed, state, mesh) in enumerate(zip(seeds, x, meshes, strict=True)):

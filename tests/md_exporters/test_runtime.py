@@ -92,7 +92,9 @@ def test_the_runtime_imports_its_heavy_libraries_when_it_samples():
 
 
 def test_runtime_meshes_match_md_sample(exported, torch_free_samples, tmp_path):
-    args = ["sample", str(exported.run), "--out", str(tmp_path), *SAMPLING]
+    # a sample depends on its seed alone: md sample at batch 1 gives the runtime's batch of 2
+    one_by_one = [*SAMPLING[:2], "--batch", "1", *SAMPLING[4:]]
+    args = ["sample", str(exported.run), "--out", str(tmp_path), *one_by_one]
     result = CliRunner().invoke(build_cli(), [*args, "--eta", "0", "--device", "cpu"])
     assert result.exit_code == 0, result.output
     lines = [json.loads(line) for line in (tmp_path / "samples.jsonl").read_text().splitlines()]

@@ -51,31 +51,25 @@ def test_sample_writes_meshes_records_preview_and_a_log(cli, tiny_unet_run, tmp_
 
 
 def test_same_seed_same_files(cli, tiny_unet_run, tmp_path):
-    common = ("--n", "3", "--steps", "4", "--seed", "7")
-    for name in ("a", "b"):
-        sample(cli, tiny_unet_run, tmp_path / name, *common, "--batch", "2", "--no-preview")
-    for name, batch in (("plain-2", "2"), ("plain-1", "1")):
-        sample(
-            cli,
-            tiny_unet_run,
-            tmp_path / name,
-            *common,
-            "--batch",
-            batch,
-            "--no-refine",
-            "--no-preview",
-        )
+    common = ("--n", "3", "--steps", "4", "--seed", "7", "--no-preview")
+    for name, batch in (("a", "2"), ("b", "2"), ("one-by-one", "1"), ("all-in-one", "3")):
+        sample(cli, tiny_unet_run, tmp_path / name, *common, "--batch", batch)
+    sample(cli, tiny_unet_run, tmp_path / "ddpm-2", *common, "--batch", "2", "--sampler", "ddpm")
+    sample(cli, tiny_unet_run, tmp_path / "ddpm-1", *common, "--batch", "1", "--sampler", "ddpm")
     sample(cli, tiny_unet_run, tmp_path / "other-seed", *common[:4], "--seed", "8", "--no-preview")
-    names = sorted(p.name for p in (tmp_path / "a").glob("sample_*.obj"))
-    assert names
+    names = sorted(p.name for p in (tmp_path / "a").glob("sample_*"))
+    assert len(names) == 6
     for name in names:
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
-        # without refinement (whose replacement noise is drawn per batch), a DDIM sample
-        # depends on its seed alone, not on its batch (up to the convolutions' rounding)
-        a = trimesh.load(tmp_path / "plain-2" / name, process=False)
-        c = trimesh.load(tmp_path / "plain-1" / name, process=False)
-        assert np.array_equal(a.faces, c.faces)
-        np.testing.assert_allclose(a.vertices, c.vertices, atol=1e-5)
+    # a sample depends on its seed alone, not on its batch, with refinement (whose
+    # replacement noise is drawn) and with a stochastic sampler (up to the convolutions'
+    # rounding)
+    for first, second in (("a", "one-by-one"), ("a", "all-in-one"), ("ddpm-2", "ddpm-1")):
+        for name in (n for n in names if n.endswith(".obj")):
+            a = trimesh.load(tmp_path / first / name, process=False)
+            c = trimesh.load(tmp_path / second / name, process=False)
+            assert np.array_equal(a.faces, c.faces)
+            np.testing.assert_allclose(a.vertices, c.vertices, atol=1e-5)
     first = (tmp_path / "a" / names[0]).read_bytes()
     assert first != (tmp_path / "other-seed" / names[0]).read_bytes()
 

@@ -47,11 +47,16 @@ def test_round_sdf_gives_signs_and_keeps_offsets():
 
 
 def test_seeded_noise_depends_on_the_seed_alone():
-    a, a_refine = seeded_noise([3, 4], GRID.num_verts)
-    b, _ = seeded_noise([4], GRID.num_verts)
+    a, a_refine, a_streams = seeded_noise([3, 4], GRID.num_verts)
+    b, _, b_streams = seeded_noise([4], GRID.num_verts)
     np.testing.assert_array_equal(a[1], b[0])  # batch-independent
     assert a.dtype == np.float32 and a.shape == (2, GRID.num_verts, 4)
     assert not np.allclose(a, a_refine)
+    # later draws continue each sample's own stream, for numpy and torch alike
+    later_a = a_streams.standard_normal((2, 5), torch.zeros(()))
+    later_b = b_streams.standard_normal((1, 5), np.zeros((), np.float32))
+    np.testing.assert_array_equal(later_a[1].numpy(), later_b[0])
+    assert later_b.dtype == np.float32 and not np.allclose(later_a[0].numpy(), later_a[1].numpy())
 
 
 def test_refinement_never_changes_the_signs_it_was_given():
@@ -60,7 +65,7 @@ def test_refinement_never_changes_the_signs_it_was_given():
     def noisy(x, t):  # a model that is wrong in a sign-changing way, so signs are not trivial
         return 0.7 * x + 0.1 * np.sin(7 * x + t[:, None, None] / 100)
 
-    x_T, x_R = seeded_noise([0, 1, 2], GRID.num_verts)
+    x_T, x_R, _ = seeded_noise([0, 1, 2], GRID.num_verts)
     plain = sample_grids(noisy, sampler(), x_T)
     refined = sample_grids(noisy, sampler(), x_T, refine_noise=x_R, generator=rng)
     assert set(np.unique(plain[..., 0])) == {-1.0, 1.0}
@@ -70,7 +75,7 @@ def test_refinement_never_changes_the_signs_it_was_given():
 
 def test_an_exact_model_generates_its_one_shape_in_numpy_and_torch():
     predict, x0 = ball_predictor(GRID)
-    x_T, x_R = seeded_noise([5], GRID.num_verts)
+    x_T, x_R, _ = seeded_noise([5], GRID.num_verts)
     for x_start, x_refine in ((x_T, x_R), (torch.from_numpy(x_T), torch.from_numpy(x_R))):
         x = sample_grids(predict, sampler(), x_start, refine_noise=x_refine)
         x = np.asarray(x)

@@ -27,7 +27,7 @@ def plain_sample(run, seed: int):
 
 def test_frame_noises_run_along_the_arc_between_the_seeds_noises():
     weights, x_T, x_R = frame_noises(SEEDS, 5, 300)
-    (a_T, b_T), (a_R, b_R) = seeded_noise(SEEDS, 300)
+    (a_T, b_T), (a_R, b_R), _ = seeded_noise(SEEDS, 300)
     assert weights.tolist() == [0.0, 0.25, 0.5, 0.75, 1.0]
     assert np.array_equal(x_T[0], a_T) and np.array_equal(x_T[-1], b_T)
     assert np.array_equal(x_R[0], a_R) and np.array_equal(x_R[-1], b_R)
