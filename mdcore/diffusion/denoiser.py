@@ -5,18 +5,18 @@ noisy grids ``x`` [B, V, 4] (sdf, dx, dy, dz per grid vertex) and timesteps ``t`
 predicted noise ``eps`` [B, V, 4]. Samplers and training only ever see that shape; how a
 network looks at the grid (a dense lattice, the edge graph) is its own business.
 
-Configs are frozen dataclasses that round-trip through JSON (checkpoints store them in
-``config.json``), with presets (``paper``, ``small``, ``tiny``) as named field overrides.
+Configs are frozen :class:`~mdcore.config.StrictConfig` dataclasses (checkpoints store them
+in ``config.json``), with presets (``paper``, ``small``, ``tiny``) as named field overrides.
 Torch is not imported here, so ``import mdcore`` stays torch-free.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import typing
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol, Self, runtime_checkable
 
-from mdcore.errors import MdError, reject_unknown
+from mdcore.config import StrictConfig
+from mdcore.errors import MdError
 
 if TYPE_CHECKING:
     import torch
@@ -35,9 +35,12 @@ def check_precision(precision: str) -> None:
 
 
 @dataclasses.dataclass(frozen=True)
-class DenoiserConfig:
+class DenoiserConfig(StrictConfig):
     """Base of the denoiser configs: subclasses declare fields (all with defaults) and
-    ``PRESETS``, a map from preset name to the field values it overrides."""
+    ``PRESETS``, a map from preset name to the field values it overrides. A run's
+    config.json stores one (:meth:`~mdcore.config.StrictConfig.to_dict`)."""
+
+    KIND: ClassVar[str] = "denoiser config"
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
     #: the preset a factory uses when it is given no config
@@ -52,16 +55,6 @@ class DenoiserConfig:
         return cls.from_dict({**cls.PRESETS[name], **overrides})
 
     @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> Self:
-        """A config from ``values`` (as :meth:`to_dict` wrote them); unknown keys are an
-        error, missing ones take the field defaults, JSON lists become tuples again."""
-        reject_unknown(
-            values, {f.name for f in dataclasses.fields(cls)}, f"{cls.__name__} field(s)"
-        )
-        hints = typing.get_type_hints(cls)
-        return cls(**{key: _restore(hints[key], value) for key, value in values.items()})
-
-    @classmethod
     def resolve(cls, config: DenoiserConfig | None) -> Self:
         """``config`` itself, or the default preset for ``None``; another class is an error."""
         if config is None:
@@ -72,23 +65,6 @@ class DenoiserConfig:
                 f"{cls.__name__}.preset(name) (presets: {', '.join(sorted(cls.PRESETS))})"
             )
         return config
-
-    def to_dict(self) -> dict[str, Any]:
-        """The fields as JSON-safe values (tuples become lists)."""
-        return {f.name: _json_safe(getattr(self, f.name)) for f in dataclasses.fields(self)}
-
-
-def _restore(hint: Any, value: Any) -> Any:
-    """``value`` read back from JSON, as the field annotated ``hint`` holds it."""
-    if typing.get_origin(hint) is tuple and isinstance(value, list | tuple):
-        return tuple(value)
-    return value
-
-
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, tuple | list):
-        return [_json_safe(v) for v in value]
-    return value
 
 
 @runtime_checkable

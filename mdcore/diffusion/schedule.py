@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
 from functools import cached_property
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
+from mdcore.config import StrictConfig
 from mdcore.diffusion.arrays import Array, coefficient
-from mdcore.errors import MdError, reject_unknown
+from mdcore.errors import MdError
 
 KINDS: tuple[str, ...] = ("linear", "cosine")
 #: offset s of the cosine schedule (Nichol & Dhariwal 2021), keeps beta_0 from vanishing
@@ -49,14 +49,19 @@ def _readonly(table: np.ndarray) -> np.ndarray:
 
 
 @dataclasses.dataclass(frozen=True)
-class NoiseSchedule:
+class NoiseSchedule(StrictConfig):
     """Betas of the forward process and the tables derived from them.
 
     :param kind: ``linear`` (betas evenly spaced from ``beta_start`` to ``beta_end``) or
         ``cosine`` (Nichol & Dhariwal 2021, s = 0.008, betas capped at 0.999; ``beta_start``
         and ``beta_end`` are then unused).
     :param num_timesteps: T, the number of noise levels.
+
+    Stored in a run's config.json and an export's model.json
+    (:class:`~mdcore.config.StrictConfig`).
     """
+
+    KIND: ClassVar[str] = "noise schedule"
 
     kind: str = "linear"
     num_timesteps: int = 1000
@@ -140,21 +145,3 @@ class NoiseSchedule:
     def score_to_eps(self, score: Array, t: Any) -> Array:
         """eps = -sqrt(1 - abar_t) score."""
         return -score * coefficient(self.sqrt_one_minus_alphas_cumprod, t, score)
-
-    # configuration -------------------------------------------------------------------
-
-    def to_dict(self) -> dict[str, Any]:
-        """The fields, JSON-safe (for a checkpoint's config.json and the ONNX model.json)."""
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> NoiseSchedule:
-        """The schedule ``to_dict`` wrote; missing keys take their defaults."""
-        known = [f.name for f in dataclasses.fields(cls)]
-        if not isinstance(d, Mapping):
-            raise MdError(
-                f"a noise schedule is a mapping with keys {', '.join(known)}; "
-                f"got {type(d).__name__}"
-            )
-        reject_unknown(d, known, "noise schedule key(s)")
-        return cls(**d)

@@ -170,7 +170,7 @@ def test_to_dict_round_trips_through_json():
 def test_from_dict_names_unknown_keys():
     with pytest.raises(MdError, match=r"unknown noise schedule key\(s\) betas, steps"):
         NoiseSchedule.from_dict({"kind": "linear", "steps": 10, "betas": []})
-    with pytest.raises(MdError, match="mapping.*; got list"):
+    with pytest.raises(MdError, match="must be an object with keys kind, .*; got list"):
         NoiseSchedule.from_dict(["linear"])
 
 
