@@ -13,7 +13,7 @@ from contextlib import contextmanager
 import click
 
 from mdcore import __version__
-from mdcore.errors import MdError
+from mdcore.errors import FieldError, MdError
 
 #: modules whose ``command`` joins the group, in ``md --help`` order
 COMMAND_MODULES: tuple[str, ...] = (
@@ -78,11 +78,33 @@ def _usage_as_one_line() -> Iterator[None]:
         raise UsageLine.of(exc) from None
 
 
+def _flag(command: click.Command | None, field: str) -> str | None:
+    """The long flag of ``command`` (or, for a group, of any of its verbs) that sets the
+    parameter ``field``."""
+    if command is None:
+        return None
+    for param in command.params:
+        if isinstance(param, click.Option) and param.name == field:
+            return max(param.opts, key=len)
+    if isinstance(command, click.Group):
+        for sub in command.commands.values():
+            if found := _flag(sub, field):
+                return found
+    return None
+
+
+def field_line(exc: FieldError, command: click.Command | None) -> str:
+    """A core error about a field, said of the flag that set it (``--steps 0: ...``) when the
+    verb has one, else as the library says it (``steps=0: ...``)."""
+    flag = _flag(command, exc.field)
+    return str(exc) if flag is None else f"{flag} {exc.value}: {exc.problem}"
+
+
 class MdGroup(click.Group):
-    """Turns :class:`MdError` from any verb into one ``Error:`` line and exit code 1, an
-    allocation that failed into one line too, a usage error into one line and exit code 2
-    (click's three), and Ctrl-C into one line and exit code 130 (128 + SIGINT, what shells
-    report)."""
+    """Turns :class:`MdError` from any verb into one ``Error:`` line and exit code 1 (a
+    :class:`FieldError` named by the verb's flag for the field), an allocation that failed
+    into one line too, a usage error into one line and exit code 2 (click's three), and
+    Ctrl-C into one line and exit code 130 (128 + SIGINT, what shells report)."""
 
     def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
         with _usage_as_one_line():  # md's own options: `md --bogus`
@@ -92,6 +114,9 @@ class MdGroup(click.Group):
         try:
             with _usage_as_one_line():  # the verbs', parsed here, nested groups' included
                 return super().invoke(ctx)
+        except FieldError as exc:
+            verb = self.get_command(ctx, ctx.invoked_subcommand or "")
+            raise click.ClickException(field_line(exc, verb)) from None
         except MdError as exc:
             raise click.ClickException(str(exc)) from None
         except KeyboardInterrupt:

@@ -15,7 +15,7 @@ one subpackage per stage and are imported from there:
 
 __version__ = "0.1.0"
 
-from mdcore.errors import MdError, MeshError
+from mdcore.errors import FieldError, MdError, MeshError
 from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.tetgrid import TetGrid
 from mdcore.hookspecs import hookimpl
@@ -32,6 +32,7 @@ from mdcore.registry import (
 
 __all__ = [
     "KINDS",
+    "FieldError",
     "MdError",
     "Mesh",
     "MeshError",

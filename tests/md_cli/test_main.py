@@ -10,7 +10,7 @@ from click.testing import CliRunner
 
 import mdcore
 from md_cli.commands.bench import BENCH_MODULES
-from md_cli.main import build_cli
+from md_cli.main import MdGroup, build_cli
 from md_cli.options import ManyValues
 from tests.conftest import modules_after, run_md
 
@@ -47,7 +47,9 @@ def test_md_help_waits_for_no_torch_mesh_or_science_library():
     """Verbs import torch, trimesh and scipy (and md bench its timers) when they run, and the
     built-in plugins register deferred factories: md --help took 5.5 s with all of them
     imported, 3.6 s with torch alone; 1.78 s with torch and 0.20 s without on 2026-12-20."""
-    start_up = "from md_cli.main import build_cli; build_cli(); import mdcore; mdcore.describe()"
+    start_up = (
+        "from md_cli.main import MdGroup, build_cli; build_cli(); import mdcore; mdcore.describe()"
+    )
     heavy = ("torch", "trimesh", "scipy", "warp", "onnxruntime", "md_cli.bench.train")
     assert modules_after(start_up, heavy) == []
 
@@ -113,6 +115,28 @@ def test_md_error_is_one_line_without_traceback():
     assert result.output == (
         "Error: grid record was fitted on bcc-32 but the checkpoint expects bcc-64\n"
     )
+
+
+def test_a_field_error_names_the_flag_that_set_the_field():
+    def fail(free_last: int, field: str) -> None:
+        raise mdcore.FieldError(field, free_last, "must be less than steps (4)")
+
+    group = MdGroup("md")
+    group.add_command(
+        click.Command(
+            "complete",
+            callback=fail,
+            params=[click.Option(["--free-last"], type=int), click.Option(["--field"])],
+        )
+    )
+    result = CliRunner().invoke(group, ["complete", "--free-last", "4", "--field", "free_last"])
+    assert (result.exit_code, result.output) == (
+        1,
+        "Error: --free-last 4: must be less than steps (4)\n",
+    )
+    # a field no flag of the verb sets is said as the library says it
+    result = CliRunner().invoke(group, ["complete", "--free-last", "4", "--field", "other"])
+    assert result.output == "Error: other=4: must be less than steps (4)\n"
 
 
 @pytest.mark.parametrize(
