@@ -266,14 +266,14 @@ def _check_inputs(out, mesh_file, view_index, size, depth, camera, free_last, st
 def _mesh_view(mesh_file: Path, view_index: int, size: int, renderer: str, device, out: Path):
     """The normalised mesh and its depth view; writes OUT/camera.json and OUT/depth.npy, so
     ``--depth OUT/depth.npy --camera OUT/camera.json`` takes the same view."""
+    from md_cli import components
     from mdcore.atomic import atomic_write_text
     from mdcore.fit.one_view import ViewCamera, render_view
     from mdcore.geometry.mesh_io import load_mesh
-    from mdcore.render.backend import make_renderer
 
     source = load_mesh(mesh_file)
     camera = ViewCamera.orbit(view_index, size=size)
-    view = render_view(source.to(device), camera, make_renderer(renderer, device))
+    view = render_view(source.to(device), camera, components.renderer(renderer, device))
     atomic_write_text(out / "camera.json", camera.to_json())
     _save_npy(out / "depth.npy", view.saved_depth())
     return source, view
@@ -307,6 +307,7 @@ def _write_sheet(path: Path, view, meshes, device) -> None:
     the input view, the mesh from the opposite side."""
     import torch
 
+    from md_cli import components
     from mdcore.render.cameras import look_at
     from mdcore.render.png import write_png
     from mdcore.render.sheets import contact_sheet, shaded_render
@@ -323,10 +324,9 @@ def _write_sheet(path: Path, view, meshes, device) -> None:
         near=camera.near,
         far=camera.far,
     )
+    backend = components.renderer("auto", device)
     shown = _depth_tile(view, size)
-    rows = [
-        torch.cat([shown[None], shaded_render(mesh, both, size, device=device)]) for mesh in meshes
-    ]
+    rows = [torch.cat([shown[None], shaded_render(mesh, both, size, backend)]) for mesh in meshes]
     write_png(path, contact_sheet(torch.stack(rows)))
 
 

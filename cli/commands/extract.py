@@ -35,13 +35,16 @@ def command(record: Path, output: Path, postprocess: bool, extractor: str) -> No
       md extract grids/chair_0000.safetensors -o chair.obj
       md extract grids/chair_0000.safetensors -o chair_raw.ply --raw
     """
+    import torch
+
+    from md_cli import components
     from mdcore.geometry.cleanup import CleanupConfig
     from mdcore.geometry.mesh_io import check_mesh_output, save_mesh
     from mdcore.records.record import load_record, record_to_mesh
 
     check_mesh_output(output)  # before extracting, which takes long at large R
-    mesh = record_to_mesh(
-        load_record(record), extractor=extractor, cleanup=CleanupConfig() if postprocess else None
-    )
+    cleanup = CleanupConfig() if postprocess else None
+    backend = components.extractor(extractor, torch.device("cpu"))
+    mesh = record_to_mesh(load_record(record), backend, cleanup=cleanup)
     save_mesh(mesh, output)
     click.echo(f"{output}: {mesh.num_verts} vertices, {mesh.num_faces} faces")

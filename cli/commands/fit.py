@@ -107,7 +107,7 @@ def command(
     if preview and summary.fitted_records:
         from mdcore.fit.dataset import write_fit_preview
 
-        write_fit_preview(summary.fitted_records[:4], out / "preview.png", device=run_device)
+        write_fit_preview(summary.fitted_records[:4], out / "preview.png", fitter)
     if summary.failed:
         raise SystemExit(1)
 

@@ -122,10 +122,12 @@ def _write_strip(path: Path, meshes, device) -> None:
     """One row: every frame from the same camera, so the shapes are comparable."""
     import torch
 
+    from md_cli import components
     from mdcore.fit.one_view import ViewCamera
     from mdcore.render.png import write_png
     from mdcore.render.sheets import contact_sheet, shaded_render
 
     camera = ViewCamera.orbit(STRIP_VIEW).cameras()
-    tiles = [shaded_render(mesh, camera, STRIP_TILE, device=device)[0] for mesh in meshes]
+    backend = components.renderer("auto", device)
+    tiles = [shaded_render(mesh, camera, STRIP_TILE, backend)[0] for mesh in meshes]
     write_png(path, contact_sheet(torch.stack(tiles)[None]))

@@ -45,13 +45,12 @@ def command(
     Example:
       md render chairs/chair_0000.obj chairs/chair_0001.obj -o chairs.png --views 6
     """
+    from md_cli import components
     from mdcore.geometry.mesh_io import load_mesh
     from mdcore.render.sheets import check_sheet_size, render_sheet
 
-    target = device
     check_sheet_size(len(meshes), views, size)  # before any mesh is loaded
+    backend = components.renderer(renderer, device)
     loaded = [load_mesh(path, normalize=True) for path in meshes]
-    render_sheet(
-        loaded, out, views=views, size=size, renderer=renderer, device=target, progress=True
-    )
+    render_sheet(loaded, out, backend, views=views, size=size, progress=True)
     click.echo(f"wrote {out} ({len(loaded)} mesh(es) x {views} views, {size} px)")

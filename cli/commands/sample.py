@@ -141,10 +141,12 @@ def command(
             samples, source = _sample_run(model, count, config, device, bar.update)
     lines = _write(samples, out, fmt, run, config, source)
     if preview and any(not s.mesh.is_empty for s in samples):
+        from md_cli import components
         from mdcore.render.sheets import render_sheet
 
         shown = [s.mesh for s in samples if not s.mesh.is_empty][:8]
-        render_sheet(shown, out / "preview.png", views=4, size=160, device=device)
+        backend = components.renderer("auto", device)
+        render_sheet(shown, out / "preview.png", backend, views=4, size=160)
     empty = [s for s in samples if s.mesh.is_empty]
     for s in empty:
         click.echo(f"sample {s.index} (seed {s.seed}) came out empty: no surface", err=True)

@@ -376,15 +376,16 @@ class _Run:
 def write_fit_preview(
     records: Sequence[str | os.PathLike],
     path: str | os.PathLike,
+    fitter: Fitter,
     *,
-    device: torch.device | str = "cpu",
     views: int = 4,
     size: int = 160,
 ) -> None:
-    """Two rows per record: its source mesh, then the mesh extracted from the record."""
+    """Two rows per record: its source mesh, then the mesh extracted from the record, with
+    ``fitter``'s extractor and renderer on its device."""
     meshes = []
     for record_path in records:
         record = load_record(record_path)
         meshes.append(load_mesh(record.metadata["source"]))
-        meshes.append(record_to_mesh(record, device=device))
-    render_sheet(meshes, path, views=views, size=size, device=device)
+        meshes.append(record_to_mesh(record, fitter.extractor, device=fitter.device))
+    render_sheet(meshes, path, fitter.renderer, views=views, size=size)

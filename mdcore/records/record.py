@@ -13,6 +13,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save
 
+from mdcore import components
 from mdcore.atomic import atomic_write_bytes
 from mdcore.errors import MdError, one_line
 from mdcore.records.manifest import FileDigest, json_object
@@ -20,6 +21,8 @@ from mdcore.records.manifest import FileDigest, json_object
 if TYPE_CHECKING:
     from mdcore.geometry.cleanup import CleanupConfig
     from mdcore.geometry.mesh import Mesh
+    from mdcore.geometry.tetgrid import TetGrid
+    from mdcore.protocols import Extractor
 
 FORMAT_VERSION = 1
 
@@ -240,13 +243,14 @@ def _check_layout(path: Path, f) -> int:
 
 def _expected_num_verts(grid: str, resolution: int) -> int | None:
     """The vertex count of grid ``grid`` at ``resolution`` without building it, where the
-    factory can tell (an optional ``num_verts(resolution)`` attribute); ``None`` otherwise.
+    factory can tell (an optional ``num_verts(resolution)`` attribute); ``None`` otherwise,
+    and for a grid whose plugin is not installed (:func:`grid_of` says so when it is used).
     :raises MdError: the factory refuses the resolution (e.g. beyond its memory bound)."""
-    from mdcore import registry
-
-    if grid not in registry.names("grid"):
-        return None  # a grid whose plugin is not installed: grid_of says so when it is used
-    count = getattr(registry.get("grid", grid), "num_verts", None)
+    try:
+        factory = components.named("grid", grid, where="the grid record")
+    except MdError:
+        return None
+    count = getattr(factory, "num_verts", None)
     return None if count is None else int(count(resolution))
 
 
@@ -263,32 +267,31 @@ def _check_vertex_count(path: Path | None, grid: str, resolution: int, num_verts
         )
 
 
-def grid_of(record: GridRecord):
-    """The tet grid a record was fitted on (its vertex count is checked before building)."""
-    from mdcore import registry
+def grid_of(record: GridRecord, where: str | Path = "the grid record") -> TetGrid:
+    """The tet grid a record was fitted on (its vertex count is checked before building).
 
+    :param where: the record's file, for the error when its grid's plugin is missing."""
     _check_vertex_count(None, record.grid, record.resolution, record.sdf.shape[0])
-    grid = registry.get("grid", record.grid)(resolution=record.resolution)
+    grid = components.named("grid", record.grid, where=where)(resolution=record.resolution)
     record.check_grid(grid)
     return grid
 
 
 def record_to_mesh(
     record: GridRecord,
+    extractor: Extractor,
     *,
-    extractor: str = "auto",
     cleanup: CleanupConfig | None = None,
     device: torch.device | str = "cpu",
 ) -> Mesh:
-    """Extract the record's surface; ``cleanup`` (if given) removes small parts and smooths."""
+    """Extract the record's surface with ``extractor`` on ``device``; ``cleanup`` (if given)
+    removes small parts and smooths."""
+    from mdcore.geometry.cleanup import postprocess
+
     grid = grid_of(record)
     sdf = record.sdf.to(device)[None]
     positions = grid.positions(record.deform.to(device)[None], record.deform_scale)
-    from mdcore import registry
-    from mdcore.geometry.cleanup import postprocess
-
-    name = registry.pick("extractor", extractor, torch.device(device))
     with torch.no_grad():
-        (mesh,) = registry.get("extractor", name)().extract(grid, sdf, positions)
+        (mesh,) = extractor.extract(grid, sdf, positions)
     mesh = mesh.detach().to("cpu")
     return postprocess(mesh, cleanup) if cleanup is not None else mesh

@@ -124,13 +124,3 @@ def broadcast_cameras(cameras: Cameras, num_meshes: int) -> Cameras:
         f"cameras of shape {list(shape)} do not fit {num_meshes} meshes: pass [K] cameras "
         f"shared by all meshes or [{num_meshes}, K]"
     )
-
-
-def make_renderer(name: str = "auto", device: torch.device | str | None = None) -> Renderer:
-    """The registered renderer ``name`` for ``device``; ``auto`` asks the registered renderers
-    (:func:`mdcore.registry.pick`)."""
-    from mdcore import registry
-
-    device = torch.device(device) if device is not None else None
-    name = registry.pick("renderer", name, device or torch.device("cpu"))
-    return registry.get("renderer", name)(device=device)

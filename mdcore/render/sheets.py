@@ -12,7 +12,7 @@ import torch
 
 from mdcore.errors import MdError
 from mdcore.geometry.mesh import Mesh
-from mdcore.render.backend import make_renderer
+from mdcore.render.backend import Renderer
 from mdcore.render.cameras import DEFAULT_FOV_DEG, Cameras, Size, image_size, orbit_cameras
 from mdcore.render.png import write_png
 from mdcore.render.shade import shade
@@ -49,11 +49,10 @@ def contact_sheet(
 
 def shaded_views(
     mesh: Mesh,
+    renderer: Renderer,
     *,
     views: int = 8,
     size: int = 256,
-    renderer: str = "auto",
-    device: torch.device | str | None = None,
     elevation_deg: float = 20.0,
 ) -> torch.Tensor:
     """[views, size, size, 3] shaded turntable views of ``mesh``, framed to fit.
@@ -61,7 +60,7 @@ def shaded_views(
     The mesh is centred on its bounding box and the cameras are put far enough away that its
     bounding sphere fills the frame.
     """
-    device = torch.device(device) if device is not None else mesh.verts.device
+    device = renderer.device or mesh.verts.device
     if mesh.is_empty:
         return torch.ones(views, size, size, 3)
     verts = mesh.verts.detach().to(device=device, dtype=torch.float32)
@@ -72,18 +71,15 @@ def shaded_views(
     cameras = orbit_cameras(views, elevation_deg=elevation_deg, radius=distance, device=device)
     cameras.near = min(cameras.near, 0.05 * distance)
     cameras.far = max(cameras.far, 4.0 * distance)
-    return shaded_render(
-        Mesh(verts, mesh.faces.to(device)), cameras, size, renderer=renderer, device=device
-    )
+    return shaded_render(Mesh(verts, mesh.faces.to(device)), cameras, size, renderer)
 
 
 def shaded_render(
     mesh: Mesh,
     cameras: Cameras,
     size: Size,
+    renderer: Renderer,
     *,
-    renderer: str = "auto",
-    device: torch.device | str | None = None,
     chunk_pixels: int = RENDER_CHUNK_PIXELS,
 ) -> torch.Tensor:
     """[K, H, W, 3] views of ``mesh`` from ``cameras`` [K], shaded under the preview lights
@@ -94,15 +90,14 @@ def shaded_render(
     height, width = image_size(size)
     if mesh.is_empty:
         return torch.ones(len(cameras), height, width, 3)
-    device = torch.device(device) if device is not None else mesh.verts.device
+    device = renderer.device or mesh.verts.device
     cameras, mesh = cameras.to(device), mesh.to(device)
-    backend = make_renderer(renderer, device)
     camera_lights = torch.tensor(PREVIEW_LIGHTS, device=device)
     step = max(1, chunk_pixels // (height * width))
     parts = []
     for start in range(0, len(cameras), step):
         chunk = cameras[start : start + step]
-        out = backend.render(mesh, chunk, size, layers=1)
+        out = renderer.render(mesh, chunk, size, layers=1)
         lights = camera_lights @ chunk.rotation  # camera -> world, [k, M, 3]
         normal, mask = out.normal[0, :, 0], out.mask[0, :, 0]
         parts.append(shade(normal, mask, lights=lights, forward=chunk.forward).cpu())
@@ -125,11 +120,10 @@ def check_sheet_size(meshes: int, views: int, size: int) -> None:
 def render_sheet(
     meshes: Sequence[Mesh],
     path: str | os.PathLike,
+    renderer: Renderer,
     *,
     views: int = 8,
     size: int = 256,
-    renderer: str = "auto",
-    device: torch.device | str | None = None,
     progress: bool = False,
 ) -> np.ndarray:
     """Write a contact-sheet PNG of ``meshes``: one row per mesh, ``views`` shaded views each.
@@ -146,7 +140,7 @@ def render_sheet(
 
         iterator = tqdm(meshes, desc="render", unit="mesh", leave=False)
     for mesh in iterator:
-        rows.append(shaded_views(mesh, views=views, size=size, renderer=renderer, device=device))
+        rows.append(shaded_views(mesh, renderer, views=views, size=size))
     sheet = contact_sheet(torch.stack(rows))
     write_png(path, sheet)
     return sheet

@@ -12,6 +12,7 @@ from click.testing import CliRunner
 
 from md_cli.bench.render import bench_mesh, parse_count
 from md_cli.main import build_cli
+from mdcore import get
 from mdcore.errors import MdError
 from mdcore.render.png import encode_png
 
@@ -92,9 +93,11 @@ def test_views_rendered_a_few_at_a_time_equal_all_at_once(mesh_files):
 
     mesh = load_mesh(mesh_files[0], normalize=True)
     cameras = orbit_cameras(5, elevation_deg=20.0, radius=2.5)
-    whole = shaded_render(mesh, cameras, 24, renderer="torch", device="cpu")
+    whole = shaded_render(mesh, cameras, 24, get("renderer", "torch")(device="cpu"))
     for chunk in (1, 2 * 24 * 24):  # a view a call; two views a call, the last one alone
-        parts = shaded_render(mesh, cameras, 24, renderer="torch", device="cpu", chunk_pixels=chunk)
+        parts = shaded_render(
+            mesh, cameras, 24, get("renderer", "torch")(device="cpu"), chunk_pixels=chunk
+        )
         assert torch.equal(parts, whole)
     assert (whole < 0.98).any(dim=-1).float().mean() > 0.1
 

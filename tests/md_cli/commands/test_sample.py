@@ -11,6 +11,7 @@ import trimesh
 from click.testing import CliRunner
 
 from md_cli.main import build_cli
+from mdcore import get
 from mdcore.records.record import load_record, record_to_mesh
 from tests.conftest import run_md
 
@@ -44,7 +45,7 @@ def test_sample_writes_meshes_records_preview_and_a_log(cli, tiny_unet_run, tmp_
         mesh = trimesh.load(tmp_path / line["mesh"], process=False)
         assert len(mesh.faces) == line["faces"] > 0
         # the record is the grid state the (raw) mesh was extracted from
-        again = record_to_mesh(record)
+        again = record_to_mesh(record, get("extractor", "marching-tets")())
         assert np.array_equal(np.asarray(mesh.faces), again.faces.numpy())
         # records hold float16 offsets: the re-extracted vertices agree to that precision
         np.testing.assert_allclose(np.asarray(mesh.vertices), again.verts.numpy(), atol=2e-3)

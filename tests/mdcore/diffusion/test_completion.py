@@ -12,7 +12,6 @@ from mdcore.diffusion.sampling import Condition, SampleConfig
 from mdcore.fit.fitter import FitResult
 from mdcore.fit.one_view import ViewCamera, render_view
 from mdcore.geometry.mesh import Mesh
-from mdcore.render.backend import make_renderer
 from mdcore.train.checkpoint import load_checkpoint
 from tests.runs import sample_run
 
@@ -24,7 +23,7 @@ def front_view(fov_deg: float = 30.0):
     """A box (x in [-0.3, 0.3], y in [-0.2, 0.2], z in [-0.25, 0.25]) seen from +z."""
     box = Mesh.from_trimesh(trimesh.creation.box([0.6, 0.4, 2 * FACE_Z]))
     camera = ViewCamera((0.0, 0.0, 2.5), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), fov_deg, (96, 96))
-    return render_view(box, camera, make_renderer("torch", "cpu"))
+    return render_view(box, camera, get("renderer", "torch")(device="cpu"))
 
 
 def test_a_view_knows_the_free_space_and_surface_it_sees_and_nothing_behind():

@@ -28,6 +28,7 @@ from mdcore.geometry.surface_points import boundary_samples, sample_surface
 from mdcore.records.record import GridRecord, load_record, record_to_mesh, save_record
 
 CONFIG = fit_config("fast", iters_sdf=12, iters_offsets=24, image_size=64, eval_points=4000)
+EXTRACTOR = get("extractor", "marching-tets")()
 
 
 def fitter(resolution=16, config=CONFIG) -> Fitter:
@@ -132,7 +133,7 @@ def fitted_sphere(tmp_path_factory):
     result = f.fit([make_target(sphere(), CONFIG, torch.device("cpu"))])[0]
     path = tmp_path_factory.mktemp("sphere") / "sphere.safetensors"
     save_record(path, record_of(f, result))
-    return f, result, record_to_mesh(load_record(path))
+    return f, result, record_to_mesh(load_record(path), EXTRACTOR)
 
 
 def test_a_fitted_sphere_is_within_a_fixed_distance_of_the_sphere(fitted_sphere):
@@ -207,7 +208,7 @@ def test_fit_dataset_writes_the_fit_result_and_a_mesh_close_to_the_source(tmp_pa
     normalised = trimesh.Trimesh(
         (source.vertices - (lo + hi) / 2) * 0.9 / (hi - lo).max(), source.faces
     )
-    mesh = record_to_mesh(record).to_trimesh()
+    mesh = record_to_mesh(record, EXTRACTOR).to_trimesh()
     ours = trimesh.sample.sample_surface(mesh, 30000, seed=3)[0]
     # on the boundary of the blob's solid: the ball's faces inside the box are no surface of it
     theirs = boundary_samples(
@@ -303,7 +304,7 @@ def test_dataset_resume_failures_and_records(tmp_path):
     assert (
         record.metadata["source"] == ok[0]["source"] and len(record.metadata["source_sha256"]) == 64
     )
-    assert record_to_mesh(record).num_faces > 0
+    assert record_to_mesh(record, EXTRACTOR).num_faces > 0
 
     again = fit_dataset(find_sources([shapes]), out, f, batch=2)
     assert (again.done, again.skipped, len(again.failed)) == (0, 2, 1)

@@ -22,10 +22,9 @@ from mdcore.fit.one_view import (
     render_view,
 )
 from mdcore.geometry.mesh import Mesh
-from mdcore.render.backend import make_renderer
 from mdcore.render.types import BACKGROUND_DEPTH
 
-RENDERER = make_renderer("torch", "cpu")
+RENDERER = get("renderer", "torch")(device="cpu")
 
 
 def box() -> Mesh:

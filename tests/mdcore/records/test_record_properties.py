@@ -148,6 +148,6 @@ def test_random_records_round_trip(record):
     grid = get("grid", "bcc")(resolution=record.resolution)
     positions = grid.positions(record.deform.half().float()[None], record.deform_scale)
     (expected,) = get("extractor", "marching-tets")().extract(grid, back.sdf[None], positions)
-    mesh = record_to_mesh(back, extractor="marching-tets")
+    mesh = record_to_mesh(back, get("extractor", "marching-tets")())
     assert torch.equal(mesh.faces, expected.faces)
     torch.testing.assert_close(mesh.verts, expected.verts)

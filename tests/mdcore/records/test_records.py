@@ -204,7 +204,9 @@ def test_save_refuses_what_would_not_load_back(tmp_path):
 
 def test_a_valid_record_extracts_a_finite_mesh(tmp_path):
     save_record(tmp_path / "r.safetensors", ball())
-    mesh = record_to_mesh(load_record(tmp_path / "r.safetensors"))
+    mesh = record_to_mesh(
+        load_record(tmp_path / "r.safetensors"), get("extractor", "marching-tets")()
+    )
     assert mesh.num_faces > 0 and bool(torch.isfinite(mesh.verts).all())
 
 
