@@ -21,7 +21,8 @@ from mdcore.geometry.procedural import make_instance
 
 
 def procedural_meshes(family: str, n: int, seed: int) -> list[Mesh]:
-    return [Mesh.from_trimesh(make_instance(family, seed, i)[0]) for i in range(n)]
+    make = registry.get("shape", family)
+    return [Mesh.from_trimesh(make_instance(family, make, seed, i)[0]) for i in range(n)]
 
 
 def _fit_all(fitter, meshes, config: FitConfig, batch: int, device, bar, points: int):

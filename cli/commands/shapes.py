@@ -44,12 +44,14 @@ def _other_entries(params: Path) -> list[dict]:
     return entries
 
 
-def _check_family(family: str) -> None:
+def _family(family: str):
+    """The registered shape family ``family``."""
     known = registry.names("shape")
     if family not in known:
         raise MdError(
             f"unknown shape family {family!r}; known families: {', '.join(known) or '(none)'}"
         )
+    return registry.get("shape", family)
 
 
 @click.command("shapes")
@@ -122,7 +124,7 @@ def command(
 
     from mdcore.geometry.mesh_io import save_mesh
 
-    _check_family(family)
+    make = _family(family)
     ensure_folder(out)
     earlier = _other_entries(out / "params.jsonl")
     lines, files = [], []
@@ -131,7 +133,7 @@ def command(
         split = split_for(seed, index, test_fraction)
         if only not in ("all", split):
             continue
-        mesh, params = make_instance(family, seed, index)
+        mesh, params = make_instance(family, make, seed, index)
         name = f"{family}_{index:04d}.{fmt}"
         save_mesh(mesh, out / name)
         files.append(name)

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import hashlib
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from mdcore import registry
 from mdcore.errors import MdError
+
+if TYPE_CHECKING:
+    from mdcore.protocols import ShapeFamily
 
 
 def _family_code(family: str) -> int:
@@ -26,18 +29,18 @@ def split_for(seed: int, index: int, test_fraction: float) -> str:
     return "test" if int.from_bytes(digest[:8], "little") / 2**64 < test_fraction else "train"
 
 
-def make_instance(family: str, seed: int, index: int):
-    """Instance ``index`` of ``family``, checked and normalised into [-0.45, 0.45]^3.
+def make_instance(family: str, make: ShapeFamily, seed: int, index: int):
+    """Instance ``index`` of the shape family ``family`` that ``make`` draws (its registered
+    factory), checked and normalised into [-0.45, 0.45]^3.
 
     :returns: ``(trimesh.Trimesh, params dict)``.
-    :raises MdError: the family is unknown or returned something that is not a mesh.
+    :raises MdError: the family returned something that is not a mesh.
     """
     import trimesh
 
     from mdcore.geometry.mesh_io import normalize
 
-    factory = registry.get("shape", family)
-    mesh, params = factory(instance_rng(seed, family, index))
+    mesh, params = make(instance_rng(seed, family, index))
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise MdError(f"shape family {family!r} returned no triangle mesh for instance {index}")
     if not np.isfinite(np.asarray(mesh.vertices)).all():

@@ -341,7 +341,7 @@ def test_banded_inside_test_equals_the_full_winding_number(shape, monkeypatch):
 
     grid = get("grid", "bcc")(resolution=24)
     if shape in ("chair", "mug"):
-        mesh = Mesh.from_trimesh(make_instance(shape, 0, 1)[0])
+        mesh = Mesh.from_trimesh(make_instance(shape, get("shape", shape), 0, 1)[0])
     else:
         mesh = blob() if shape == "blob" else open_box()
     target = make_target(mesh, CONFIG, torch.device("cpu"))
@@ -374,7 +374,9 @@ def test_fitting_four_times_longer_is_not_worse():
     from mdcore.geometry.procedural import make_instance
 
     grid = get("grid", "bcc")(resolution=16)
-    chairs = [Mesh.from_trimesh(make_instance("chair", 0, i)[0]) for i in (0, 1)]
+    chairs = [
+        Mesh.from_trimesh(make_instance("chair", get("shape", "chair"), 0, i)[0]) for i in (0, 1)
+    ]
     chamfers = {}
     for iters in (160, 640):
         config = fit_config("default", iters=iters, eval_points=8000, image_size=64, w_sign=0.0)
@@ -392,7 +394,9 @@ def test_random_init_reaches_the_winding_init_chamfer():
     from mdcore.geometry.procedural import make_instance
 
     grid = get("grid", "bcc")(resolution=16)
-    chairs = [Mesh.from_trimesh(make_instance("chair", 0, i)[0]) for i in (0, 1)]
+    chairs = [
+        Mesh.from_trimesh(make_instance("chair", get("shape", "chair"), 0, i)[0]) for i in (0, 1)
+    ]
     chamfers = {}
     for init in ("winding", "random"):
         config = fit_config("default", init=init, eval_points=8000)
@@ -410,7 +414,7 @@ def test_the_normal_term_raises_normal_consistency():
     from mdcore.geometry.procedural import make_instance
 
     grid = get("grid", "bcc")(resolution=24)
-    chair = Mesh.from_trimesh(make_instance("chair", 0, 0)[0])
+    chair = Mesh.from_trimesh(make_instance("chair", get("shape", "chair"), 0, 0)[0])
     scores = {}
     for weight in (0.0, 5.0):
         config = fit_config("default", w_normal=weight, eval_points=8000)
@@ -491,7 +495,9 @@ def test_a_fit_step_costs_about_as_many_ops_for_eight_shapes_as_for_two():
     """On a GPU each op is a launch and the fit is launch-bound: a loop over the meshes
     inside the step (61 ops a shape per step before the packed sampling and projection)
     would make batching pay little."""
-    chairs = [Mesh.from_trimesh(make_instance("chair", 0, i)[0]) for i in range(8)]
+    chairs = [
+        Mesh.from_trimesh(make_instance("chair", get("shape", "chair"), 0, i)[0]) for i in range(8)
+    ]
 
     def ops_per_step(count: int) -> float:
         totals = []
