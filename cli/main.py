@@ -97,7 +97,13 @@ def field_line(exc: FieldError, command: click.Command | None) -> str:
     """A core error about a field, said of the flag that set it (``--steps 0: ...``) when the
     verb has one, else as the library says it (``steps=0: ...``)."""
     flag = _flag(command, exc.field)
-    return str(exc) if flag is None else f"{flag} {exc.value}: {exc.problem}"
+    if flag is None:
+        return str(exc)
+    value = exc.value
+    if isinstance(value, bool):  # a flag says itself: --resume, not --resume True
+        return f"{flag}: {exc.problem}"
+    shown = " ".join(map(str, value)) if isinstance(value, list | tuple) else value
+    return f"{flag} {shown}: {exc.problem}"
 
 
 class MdGroup(click.Group):

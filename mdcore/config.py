@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, ClassVar, Self
 
-from mdcore.errors import MdError
+from mdcore.errors import FieldError, MdError
 
 
 class ConfigError(MdError):
@@ -136,9 +136,12 @@ class StrictConfig:
     ``to_json``/``from_json``/``load``, strict about keys and types (see the module).
 
     :cvar KIND: what the config is called in errors ("run config", "camera file").
+    :cvar DOCS: where its keys are documented, for the errors about keys and types ("" for
+        none).
     """
 
     KIND: ClassVar[str] = "config"
+    DOCS: ClassVar[str] = ""
 
     def to_dict(self) -> dict[str, Any]:
         """The fields as JSON-safe values (tuples become lists), in field order."""
@@ -154,18 +157,20 @@ class StrictConfig:
 
         :param where: the file (or other source) the values came from, for errors.
         :raises ConfigError: not a mapping, an unknown or missing key, a value of the wrong
-            type; ``__post_init__``'s own checks raise as they do.
+            type, and a value ``__post_init__`` refuses (a :class:`~mdcore.errors.FieldError`)
+            when the values come from a file, ``where``.
+        :raises FieldError: a value ``__post_init__`` refuses, for values given in code.
         """
         prefix = f"{where}: " if where is not None else ""
         fields = {f.name: f for f in dataclasses.fields(cls)}
         if not isinstance(values, Mapping):
-            raise ConfigError(
+            raise cls._key_error(
                 f"{prefix}the {cls.KIND} must be an object with keys {', '.join(fields)}; "
                 f"got {type(values).__name__}"
             )
         unknown = sorted(set(values) - set(fields), key=str)
         if unknown:
-            raise ConfigError(
+            raise cls._key_error(
                 f"{prefix}unknown {cls.KIND} key(s) {', '.join(map(str, unknown))}; known: "
                 f"{', '.join(fields)}"
             )
@@ -176,17 +181,28 @@ class StrictConfig:
         ]
         missing = [name for name in required if name not in values]
         if missing:
-            raise ConfigError(f"{prefix}{cls.KIND} without {', '.join(missing)}")
+            raise cls._key_error(
+                f"{prefix}missing {', '.join(missing)}; the {cls.KIND} holds {', '.join(fields)}"
+            )
         hints = typing.get_type_hints(cls)
         given = {}
         for key, value in values.items():
             try:
                 given[key] = _coerce(hints[key], value)
             except _Mismatch:
-                raise ConfigError(
+                raise cls._key_error(
                     f"{prefix}{key} is {json.dumps(value)[:60]}, expected {_describe(hints[key])}"
                 ) from None
-        return cls(**given)
+        try:
+            return cls(**given)
+        except FieldError as exc:
+            if where is None:
+                raise
+            raise ConfigError(f"{prefix}{exc}") from None
+
+    @classmethod
+    def _key_error(cls, message: str) -> ConfigError:
+        return ConfigError(f"{message} ({cls.DOCS} lists the fields)" if cls.DOCS else message)
 
     @classmethod
     def from_json(cls, text: str, where: str | Path) -> Self:

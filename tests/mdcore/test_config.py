@@ -9,6 +9,7 @@ import json
 import pytest
 
 from mdcore.config import ConfigError, StrictConfig
+from mdcore.errors import FieldError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,8 +65,11 @@ def test_json_lists_become_tuples_and_integers_floats():
             {"name": "x", "inner": {"size": [1, 2]}, "bogus": 1, "Bad": 2},
             r"c.json: unknown example config key\(s\) Bad, bogus; known: name, inner, scale",
         ),
-        ({"inner": {"size": [1, 2]}}, r"c.json: example config without name$"),
-        ({"name": "x", "inner": {}}, r"inner config without size$"),
+        (
+            {"inner": {"size": [1, 2]}},
+            r"c.json: missing name; the example config holds name, inner, scale, count, ",
+        ),
+        ({"name": "x", "inner": {}}, r"missing size; the inner config holds size, label$"),
         ({"name": 3, "inner": {"size": [1, 2]}}, r"c.json: name is 3, expected a string$"),
         (
             {"name": "x", "inner": {"size": [1, 2]}, "count": 2.5},
@@ -105,6 +109,24 @@ def test_json_lists_become_tuples_and_integers_floats():
 def test_every_mismatch_is_one_error_naming_the_key(values, message):
     with pytest.raises(ConfigError, match=message):
         Example.from_dict(values, "c.json")
+
+
+@dataclasses.dataclass(frozen=True)
+class Ranged(StrictConfig):
+    KIND = "ranged config"
+
+    size: int = 1
+
+    def __post_init__(self) -> None:
+        if self.size < 1:
+            raise FieldError("size", self.size, "must be at least 1")
+
+
+def test_a_value_out_of_range_names_the_field_and_the_file_it_came_from():
+    with pytest.raises(FieldError, match=r"^size=0: must be at least 1$"):
+        Ranged.from_dict({"size": 0})
+    with pytest.raises(ConfigError, match=r"^c.json: size=0: must be at least 1$"):
+        Ranged.from_dict({"size": 0}, "c.json")
 
 
 def test_files_that_are_not_json_or_not_text_are_one_line(tmp_path):
