@@ -6,19 +6,32 @@ commands) and returns nothing; the registry records who registered what.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, Protocol
 
 import pluggy
 
 if TYPE_CHECKING:
     import click
 
-    from mdcore.registry import Register
-
 PROJECT = "meshdiffusion"
 
 hookspec = pluggy.HookspecMarker(PROJECT)
 hookimpl = pluggy.HookimplMarker(PROJECT)
+
+
+class Register(Protocol):
+    """What a ``md_register_*`` hook receives: one component kind's ``register`` callable,
+    bound to the plugin that implements the hook, so that what it registers is credited to
+    it (``md plugins``, the error for a duplicate name)."""
+
+    #: the component kind this hook registers (``grid``, ``extractor``, ...)
+    kind: str
+    #: who registers: ``built-in`` or ``distribution==version``
+    provider: str
+
+    def __call__(self, name: str, factory: Callable[..., Any], *, description: str = "") -> None:
+        """Record ``factory`` as the ``kind`` component ``name`` (kebab-case, unique)."""
 
 
 @hookspec
@@ -100,28 +113,3 @@ def md_register_commands(cli: click.Group) -> None:
 
     :param cli: the ``md`` click group; call ``cli.add_command(command)``.
     """
-
-
-def hook_specs() -> list:
-    """Every hook specification function, in definition order."""
-    return [f for name, f in globals().items() if name.startswith("md_register_")]
-
-
-def signature_text(spec) -> str:
-    """``name(arg: Type) -> None`` as written in the spec's source."""
-    import inspect
-
-    params = ", ".join(
-        f"{p.name}: {p.annotation}" for p in inspect.signature(spec).parameters.values()
-    )
-    return f"{spec.__name__}({params}) -> None"
-
-
-def hook_reference() -> str:
-    """The hook reference section of docs/plugins.md, generated from the specs above."""
-    import inspect
-
-    parts = []
-    for spec in hook_specs():
-        parts.append(f"### `{signature_text(spec)}`\n\n{inspect.getdoc(spec)}\n")
-    return "\n".join(parts)

@@ -16,7 +16,7 @@ import re
 import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Generic, TypeVar
+from typing import TYPE_CHECKING, Any
 
 import pluggy
 
@@ -42,8 +42,6 @@ KIND_HOOKS: dict[str, str] = {
 KINDS: tuple[str, ...] = tuple(KIND_HOOKS)
 
 _NAME = re.compile(r"^[a-z0-9]+(-[a-z0-9]+)*$")
-
-F = TypeVar("F", bound=Callable[..., Any])
 
 
 class PluginError(MdError):
@@ -73,15 +71,16 @@ class Entry:
         return {"name": self.name, "provider": self.provider, "description": self.description}
 
 
-class Register(Generic[F]):
-    """What a ``md_register_*`` hook receives: ``register(name, factory, *, description="")``."""
+class Registration:
+    """The :class:`mdcore.hookspecs.Register` that the registry hands one plugin's hook for
+    ``kind``: each call adds an :class:`Entry` credited to ``provider``."""
 
     def __init__(self, registry: Registry, kind: str, provider: str) -> None:
         self._registry = registry
         self.kind = kind
         self.provider = provider
 
-    def __call__(self, name: str, factory: F, *, description: str = "") -> None:
+    def __call__(self, name: str, factory: Callable[..., Any], *, description: str = "") -> None:
         self._registry._add(Entry(self.kind, name, factory, description, self.provider))
 
 
@@ -235,7 +234,7 @@ class Registry:
         self._loaded = True
         self._discover()
         for kind, hook_name in KIND_HOOKS.items():
-            self._call_hooks(hook_name, lambda p, k=kind: {"register": Register(self, k, p)})
+            self._call_hooks(hook_name, lambda p, k=kind: {"register": Registration(self, k, p)})
         return self
 
     def _add(self, entry: Entry) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import importlib.util
 import inspect
 import sys
@@ -13,7 +14,18 @@ from mdcore import hookspecs
 
 REPO = Path(__file__).resolve().parents[1]
 PLUGINS_MD = (REPO / "docs" / "plugins.md").read_text()
-SPECS = hookspecs.hook_specs()
+
+
+def script(path: str):
+    """The repository script at ``path`` (not in any package), imported as a module."""
+    spec = importlib.util.spec_from_file_location(Path(path).stem, REPO / path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+GENERATOR = script("docs/gen_hook_reference.py")
+SPECS = GENERATOR.hook_specs()
 
 
 def test_there_are_hooks():
@@ -29,7 +41,7 @@ def test_there_are_hooks():
 
 @pytest.mark.parametrize("spec", SPECS, ids=lambda s: s.__name__)
 def test_hook_documented_with_exact_signature(spec):
-    assert f"### `{hookspecs.signature_text(spec)}`" in PLUGINS_MD
+    assert f"### `{GENERATOR.signature_text(spec)}`" in PLUGINS_MD
 
 
 @pytest.mark.parametrize("spec", SPECS, ids=lambda s: s.__name__)
@@ -40,7 +52,29 @@ def test_hook_has_param_lines_for_every_argument(spec):
 
 
 def test_generated_reference_is_current():
-    assert hookspecs.hook_reference() in PLUGINS_MD, "run: python docs/gen_hook_reference.py"
+    assert GENERATOR.hook_reference() in PLUGINS_MD, "run: python docs/gen_hook_reference.py"
+
+
+def test_generated_reference_is_read_from_the_specs_as_they_are(monkeypatch):
+    """A spec whose docstring changed makes the reference above out of date."""
+    monkeypatch.setattr(hookspecs.md_register_grids, "__doc__", "Register grids, reworded.")
+    reference = GENERATOR.hook_reference()
+    assert "Register grids, reworded." in reference
+    assert reference not in PLUGINS_MD
+
+
+def test_the_specs_do_not_import_the_registry():
+    """mdcore.registry imports the specs; the specs type ``register`` with their own
+    protocol, so the two modules form no import circle (not even under TYPE_CHECKING)."""
+    tree = ast.parse((REPO / "mdcore" / "hookspecs.py").read_text())
+    imported = [
+        f"{node.module}.{alias.name}" if isinstance(node, ast.ImportFrom) else alias.name
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Import | ast.ImportFrom)
+        for alias in node.names
+    ]
+    assert "pluggy" in imported  # the walk sees the module's imports
+    assert not [name for name in imported if name.startswith("mdcore.registry")]
 
 
 @pytest.mark.parametrize("spec", SPECS, ids=lambda s: s.__name__)
@@ -66,10 +100,7 @@ def test_component_hook_points_to_existing_protocols(spec):
 
 
 def mutation_tool():
-    spec = importlib.util.spec_from_file_location("mutation_tool", REPO / "tools" / "mutation.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
-    return tool
+    return script("tools/mutation.py")
 
 
 def test_the_mutation_run_names_only_files_that_exist(monkeypatch):

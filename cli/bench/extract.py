@@ -1,7 +1,7 @@
 """``md bench extract``: time surface extractors against the classic DMTet algorithm.
 
 The baseline row is the classic DMTet extraction
-(:mod:`mdcore.geometry.classic_marching_tets`, a per-call ``torch.unique``); the registered
+(:mod:`md_cli.bench.classic_marching_tets`, a per-call ``torch.unique``); the registered
 extractors use precomputed grid tables instead; the ratio column says how many times faster
 than the baseline each one is.
 """
@@ -15,11 +15,11 @@ import torch
 from tqdm import tqdm
 
 import mdcore
+from md_cli.bench.classic_marching_tets import ClassicMarchingTets
 from md_cli.bench.table import Measured, measured_table, median_ms
 from md_cli.options import ManyValues, component_option, device_option
 from mdcore import registry
 from mdcore.errors import MdError
-from mdcore.geometry.classic_marching_tets import ClassicMarchingTets
 from mdcore.geometry.tetgrid import TetGrid
 
 BASELINE = "classic (unique)"

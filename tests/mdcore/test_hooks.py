@@ -5,13 +5,15 @@ tests/test_docs.py checks that every hook in mdcore/hookspecs.py has a ``test_<h
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import click
 import numpy as np
 import torch
 from click.testing import CliRunner
 
 from mdcore import Mesh, TetGrid, hookimpl
-from mdcore.registry import Registry
+from mdcore.registry import KIND_HOOKS, Registry
 
 
 def serve(plugin) -> Registry:
@@ -140,3 +142,28 @@ def test_md_register_commands():
     serve(Plugin()).add_commands(group)
     result = CliRunner().invoke(group, ["hello"])
     assert result.exit_code == 0 and result.output == "hello from a plugin\n"
+
+
+def test_every_component_hook_receives_a_register_bound_to_its_kind_and_plugin():
+    """What :class:`mdcore.hookspecs.Register` promises: ``kind``, ``provider`` and a call
+    that adds the factory under that kind, credited to the plugin."""
+    received = {}
+
+    def implementation(kind: str):
+        @hookimpl(specname=KIND_HOOKS[kind])
+        def register_one(register):
+            received[kind] = (register.kind, register.provider)
+            register(f"one-{kind}", kind.upper, description=f"the {kind}")
+
+        return register_one
+
+    plugin = SimpleNamespace(**{f"register_{kind}": implementation(kind) for kind in KIND_HOOKS})
+    registry = serve(plugin)
+    for kind in KIND_HOOKS:
+        entry = registry.entry(kind, f"one-{kind}")
+        assert (entry.factory(), entry.description, entry.provider) == (
+            kind.upper(),
+            f"the {kind}",
+            "test-plugin",
+        )
+    assert received == {kind: (kind, "test-plugin") for kind in KIND_HOOKS}

@@ -8,11 +8,11 @@ import torch
 from click.testing import CliRunner
 
 from md_cli.bench import extract as bench_extract
+from md_cli.bench.classic_marching_tets import ClassicMarchingTets
 from md_cli.main import build_cli
 from md_plugins.extractors import marching_tets_warp_extractor
 from md_plugins.grids.bcc import build
 from mdcore.errors import MdError
-from mdcore.geometry.classic_marching_tets import ClassicMarchingTets
 
 
 @pytest.fixture(scope="module")

@@ -17,8 +17,8 @@ import pytest
 import torch
 
 import mdcore
+from md_cli.bench.classic_marching_tets import ClassicMarchingTets
 from md_plugins.grids.bcc import build
-from mdcore.geometry.classic_marching_tets import ClassicMarchingTets
 from mdcore.geometry.marching_tets_numpy import extract_numpy
 
 EXTRACTORS = ["marching-tets", "marching-tets-warp", "numpy", "classic"]

@@ -2,14 +2,14 @@
 # The GPU measurements of docs/benchmarks.md in one run on a machine that has torch with CUDA
 # (no network needed): installs md (no dependencies) into /tmp, runs the CUDA tests and the
 # benchmarks, and ends with the tables. trimesh, if missing, is taken from wheels in .whl/.
-# Usage: bash docs/benchmarks/gpu_session.sh [sections...]  (not through `| tail`: a call cut
+# Usage: bash tools/benchmarks/gpu_session.sh [sections...]  (not through `| tail`: a call cut
 # at its time limit then returns nothing, while $OUT/tables.txt keeps every finished table)
 # Sections run in the order given (put first what matters most: a lease may end mid-run);
 # default: tests peak fit quality sample train compile probe probe_train paper (compile is
 # compile_train then compile_sample, which a short lease can take alone; train is train_paper
 # then train_small).
 set -uo pipefail
-source docs/benchmarks/gpu_env.sh
+source tools/benchmarks/gpu_env.sh
 sections=${*:-"tests peak fit quality sample train compile probe probe_train paper"}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 
@@ -41,38 +41,38 @@ measured_peak() {  # --peak-tflops of the measured bf16 rate once `peak` has run
   [[ -s /tmp/bf16_tflops ]] && echo "--peak-tflops $(cat /tmp/bf16_tflops)"
 }
 probe() {
-  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only conv fwd
+  python3 tools/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only conv fwd
 }
 probe_train() {
-  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only "train compiled"
+  python3 tools/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only "train compiled"
 }
 tuned_train() {  # the compiled step with every cuDNN algorithm timed, then with inductor's
                  # coordinate-descent tuning of its own kernels
-  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
+  python3 tools/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
       --only "train compiled NCDHW" --cudnn-limit 0
-  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
+  python3 tools/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
       --only "train compiled NCDHW" --inductor coordinate_descent_tuning=True
 }
 blocks() {  # one residual stage and one attention stage of the paper U-Net, compiled forward
             # and backward: channels-first, channels-last with nn.GroupNorm, and channels-last
             # with md's (plugins/denoisers/channels_last.py); then where the channels-last
             # residual stage's GPU time goes, either way
-  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
+  python3 tools/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
       --only block "profile block"
 }
 ndhwc_code() {  # the generated kernels of the channels-last residual stage with nn.GroupNorm
                 # (its fused kernel that copies channels-first, docs/benchmarks.md), gzipped
                 # into $OUT
-  TORCH_LOGS=output_code python3 docs/benchmarks/speed_probe.py --res 64 --preset paper \
+  TORCH_LOGS=output_code python3 tools/benchmarks/speed_probe.py --res 64 --preset paper \
       --device cuda --only "block res NDHWC torch norm" 2>&1 | gzip > "${OUT:-/tmp}/ndhwc_output_code.txt.gz"
   zcat "${OUT:-/tmp}/ndhwc_output_code.txt.gz" | grep -E '^block res' || true
 }
 baseline_train() {  # the compiled step channels-first, as md trained on CUDA until 2026-12-21
-  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
+  python3 tools/benchmarks/speed_probe.py --res 64 --preset paper --device cuda \
       --only "train compiled NCDHW"
 }
 profile() {  # where the GPU time of a compiled training step (either layout) and forward goes
-  python3 docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only profile
+  python3 tools/benchmarks/speed_probe.py --res 64 --preset paper --device cuda --only profile
 }
 train_paper() {
   echo "## train, paper"

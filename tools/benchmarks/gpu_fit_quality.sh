@@ -2,7 +2,7 @@
 # #14's quality check on a GPU: 20 procedural chairs at R=64, the default preset batched, then
 # the paper preset (random init, 1000 + 1000 steps, 256 px) on 4 of them. Ends with the tables.
 set -uo pipefail
-source docs/benchmarks/gpu_env.sh
+source tools/benchmarks/gpu_env.sh
 nvidia-smi --query-gpu=name --format=csv,noheader
 {
   echo "## default preset, 20 chairs, batch 20"

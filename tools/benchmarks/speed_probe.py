@@ -4,19 +4,20 @@ Times, on one card: cuDNN's 3-D convolutions of the paper U-Net's finest level a
 NCDHW, in NDHWC (channels-last, weights too) and as conv2d over depth slices (two ways); the
 ``unet3d`` denoiser's forward (sampling: no autograd, batch --batch) eager and compiled in
 both layouts, with bf16 weights, and compiled with its 3x3x3 convolutions as depth-slice
-conv2d; the full training step (:class:`mdcore.train.loop.Trainer`) compiled in both layouts
+conv2d; the full training step (:class:`mdcore.train.step.Trainer`) compiled in both layouts
 and with the slices; and where the GPU time of a compiled training step and a compiled
 forward goes (``profile ...``: kernel time by kind, from ``torch.profiler``). Prints one
-table. Run on the GPU machine by docs/benchmarks/gpu_session.sh (sections ``probe``,
+table. Run on the GPU machine by tools/benchmarks/gpu_session.sh (sections ``probe``,
 ``probe_train``, ``profile``); on a CPU it times the same variants.
 
-    python docs/benchmarks/speed_probe.py --res 64 --preset paper --device cuda
+    python tools/benchmarks/speed_probe.py --res 64 --preset paper --device cuda
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import statistics
 import time
 import types
 from collections.abc import Callable
@@ -25,17 +26,41 @@ import torch
 import torch._inductor.config
 import torch.nn.functional as F
 
-from md_cli.bench.table import median_ms
-from md_cli.bench.train import random_grids
 from md_plugins.denoisers.channels_last import GroupNorm
 from md_plugins.denoisers.unet3d import UNet3DConfig
 from md_plugins.denoisers.unet3d_network import Stage
 from mdcore import registry
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.train.config import TrainConfig
-from mdcore.train.loop import Trainer
+from mdcore.train.step import Trainer
 
 CL = torch.channels_last_3d
+
+
+def median_ms(run: Callable[[], object], device: torch.device, warmup: int, repeats: int) -> float:
+    """Median wall time of ``run`` in milliseconds over ``repeats`` calls after ``warmup``
+    (compilation, cuDNN's algorithm search), CUDA synchronised around each call."""
+    cuda = device.type == "cuda"
+    for _ in range(warmup):
+        run()
+    times = []
+    for _ in range(repeats):
+        if cuda:
+            torch.cuda.synchronize(device)
+        start = time.perf_counter()
+        run()
+        if cuda:
+            torch.cuda.synchronize(device)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times) * 1e3
+
+
+def random_grids(batch: int, vertices: int, device: torch.device) -> torch.Tensor:
+    """[B, V, 4] grids like fitted records (sdf ±1, offsets uniform in [-1, 1]), seed 0."""
+    g = torch.Generator().manual_seed(0)
+    sdf = torch.where(torch.rand(batch, vertices, 1, generator=g) > 0.5, 1.0, -1.0)
+    deform = torch.rand(batch, vertices, 3, generator=g) * 2 - 1
+    return torch.cat([sdf, deform], dim=-1).to(device)
 
 
 def build(res: int, preset: str, layout: str, device: torch.device):
