@@ -10,8 +10,8 @@ import click
 from md_cli.options import device_option
 from md_cli.progress import shape_bar
 
-#: mdcore.eval.generative.EMD_METHODS, spelt out: that module imports torch and trimesh, which
-#: md --help need not wait for (a test keeps the two equal)
+#: mdcore.eval.emd.EMD_METHODS, spelt out: that module imports torch, which md --help need not
+#: wait for (a test keeps the two equal)
 EMD_METHODS = ("approx", "exact")
 
 
@@ -62,7 +62,8 @@ def command(gen: Path, ref: Path, points: int, as_json: bool, device, emd: str, 
       md eval samples chairs --device cuda
       md eval samples chairs --points 512 --emd exact --json
     """
-    from mdcore.eval.generative import SCALES, evaluate, find_shapes, load_shapes
+    from mdcore.eval.generative import SCALES, evaluate
+    from mdcore.eval.shapes import find_shapes, load_shapes
 
     gen_paths, ref_paths = find_shapes(gen), find_shapes(ref)
     with shape_bar(len(gen_paths) + len(ref_paths), "load") as bar:

@@ -5,13 +5,10 @@ The definitions are PointFlow's (Yang et al. 2019, ``compute_all_metrics`` and
 report:
 
 * a shape is a cloud of P points, normalised first (bounding-box centre at the origin,
-  longest side 1: :func:`normalise`); a mesh has its vertices normalised, then is sampled
-  uniformly by area;
+  longest side 1): :mod:`mdcore.eval.shapes` loads them;
 * CD(x, y): the mean squared distance from each point of x to its nearest point of y, plus the
   same from y to x (a sum of the two means);
-* EMD(x, y): the mean Euclidean distance between matched points under the bijection x -> y of
-  least total distance (``exact``: the Hungarian method; ``approx``: an auction, within
-  :data:`EMD_TOLERANCE` of it, see :func:`auction`);
+* EMD(x, y): the earth mover's distance of :mod:`mdcore.eval.emd` (``exact`` or ``approx``);
 * with ``m_rs[r, s]`` the distance from reference r to generated shape s, and ``m_rr``,
   ``m_ss`` within each set: MMD is the mean over references of the distance to the nearest
   generated shape; COV the share of references that are the nearest reference of at least one
@@ -34,34 +31,19 @@ random (PointFlow leaves it to ``topk``). Ties only arise between identical clou
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
-import numpy as np
 import torch
 
-from mdcore.errors import MdError, one_line
-from mdcore.geometry.mesh_io import READ_FORMATS, load_mesh
-from mdcore.geometry.surface_points import sample_surface_faces
-
-#: what a folder's shapes may be: the meshes md reads, and point clouds saved by numpy.save
-SHAPE_SUFFIXES: tuple[str, ...] = (*READ_FORMATS, ".npy")
+from mdcore.errors import MdError
+from mdcore.eval.emd import EMD_METHODS, emd_approx, emd_exact
 
 #: grid points per axis of the JSD's occupancy grid, spanning [-0.5, 0.5]
 JSD_RESOLUTION = 28
 
 #: most distances one batch of pairs holds at once (CD: P * P per pair; bounds memory)
 BLOCK = 2**25
-
-#: the approximate EMD exceeds the exact one by at most this share (see :func:`auction`)
-EMD_TOLERANCE = 0.01
-
-#: the auction's smallest increment, as a share of the largest cost: it ends the auction on
-#: identical clouds (where the lower bound is 0) and stays far above float32 rounding
-AUCTION_FLOOR = 1e-5
-
-EMD_METHODS = ("approx", "exact")
 
 #: metric -> (factor, unit) of the reported numbers, as published tables give them
 SCALES: dict[str, tuple[float, str]] = {
@@ -94,223 +76,11 @@ class GenerativeMetrics:
         return asdict(self)
 
 
-def bounding_box_frame(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(centre [..., 1, 3], scale [..., 1, 1])`` such that ``(points - centre) * scale`` has
-    its bounding box centred at the origin and a longest side of 1.
-
-    :param points: [P, 3] or [N, P, 3] (each shape its own box).
-    :raises MdError: all points of a shape coincide (there is nothing to scale).
-    """
-    lo, hi = points.amin(-2, keepdim=True), points.amax(-2, keepdim=True)
-    longest = (hi - lo).amax(-1, keepdim=True)
-    if not bool((longest > 0).all()):
-        raise MdError("all points coincide, so the shape cannot be scaled to longest side 1")
-    return (lo + hi) / 2, 1 / longest
-
-
-def normalise(points: torch.Tensor) -> torch.Tensor:
-    """``points`` [P, 3] or [N, P, 3] moved and scaled, each shape alike on all axes, so that
-    its bounding box is centred at the origin with longest side 1 (inside [-0.5, 0.5]^3).
-
-    :raises MdError: all points of a shape coincide.
-    """
-    centre, scale = bounding_box_frame(points)
-    return (points - centre) * scale
-
-
-def find_shapes(folder: str | Path) -> list[Path]:
-    """Every mesh and ``.npy`` cloud under ``folder`` (recursively), sorted by path; other
-    files (records, previews, logs) are left alone.
-
-    :raises MdError: ``folder`` is not a folder or holds no shape.
-    """
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise MdError(f"{folder}: not a folder; give a folder of meshes or .npy point clouds")
-    found = sorted(
-        p for p in folder.rglob("*") if p.suffix.lower() in SHAPE_SUFFIXES and p.is_file()
-    )
-    if not found:
-        raise MdError(
-            f"{folder}: no shapes in it; put meshes ({' '.join(READ_FORMATS)}) or .npy point "
-            "clouds of shape [N, 3] there"
-        )
-    return found
-
-
-def load_shapes(
-    paths: Sequence[Path],
-    points: int,
-    *,
-    seed: int = 0,
-    on_shape: Callable[[], None] | None = None,
-) -> torch.Tensor:
-    """The shape files ``paths`` (see :func:`find_shapes`) as normalised clouds:
-    [N, points, 3] float32.
-
-    One generator seeded with ``seed`` draws for the shapes in order, so the same files and
-    seed give the same clouds (a folder compared with itself gives identical sets).
-
-    :param on_shape: called after each shape.
-    :raises MdError: naming the file: unreadable, no faces, too few points, not [N, 3].
-    """
-    generator = torch.Generator().manual_seed(seed)
-    clouds = []
-    for path in paths:
-        clouds.append(shape_points(path, points, generator))
-        if on_shape is not None:
-            on_shape()
-    return torch.stack(clouds)
-
-
-def shape_points(path: Path, points: int, generator: torch.Generator) -> torch.Tensor:
-    """[points, 3] float32 of one shape file, normalised: a mesh sampled by area, or a
-    ``.npy`` cloud subsampled without replacement (taken whole when it has ``points``)."""
-    if path.suffix.lower() == ".npy":
-        return _cloud_points(path, points, generator)
-    return _mesh_points(path, points, generator)
-
-
-def _mesh_points(path: Path, points: int, generator: torch.Generator) -> torch.Tensor:
-    mesh = load_mesh(path, normalize=False)
-    # the box of the vertices faces use: a stray unreferenced vertex must not shrink the shape
-    centre, scale = bounding_box_frame(mesh.verts[mesh.faces.unique()])
-    return sample_surface_faces((mesh.verts - centre) * scale, mesh.faces, points, generator)[0]
-
-
-def _cloud_points(path: Path, points: int, generator: torch.Generator) -> torch.Tensor:
-    try:
-        array = np.load(path, allow_pickle=False)
-    except Exception as exc:  # numpy raises ValueError, OSError, EOFError, ... by cause
-        raise MdError(f"{path}: unreadable .npy file ({one_line(exc)})") from None
-    if array.ndim != 2 or array.shape[1] != 3 or array.dtype.kind not in "iuf":
-        raise MdError(
-            f"{path}: expected a point cloud of shape [N, 3], got {array.dtype} {list(array.shape)}"
-        )
-    if not np.isfinite(array).all():
-        raise MdError(f"{path}: the cloud has NaN or infinite coordinates")
-    if len(array) < points:
-        raise MdError(
-            f"{path}: {len(array)} points, fewer than the {points} asked for; "
-            f"ask for {len(array)} or fewer (--points {len(array)})"
-        )
-    try:
-        cloud = normalise(torch.as_tensor(array, dtype=torch.float64)).float()
-    except MdError as exc:
-        raise MdError(f"{path}: {exc}") from None
-    if len(cloud) > points:
-        cloud = cloud[torch.randperm(len(cloud), generator=generator)[:points]]
-    return cloud
-
-
 def chamfer_distances(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """CD of each pair: ``x`` [B, P, 3] and ``y`` [B, Q, 3] -> [B] (squared distances)."""
     # the direct path: the matmul one loses the small distances to cancellation
     d = torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist").square()
     return d.amin(2).mean(1) + d.amin(1).mean(1)
-
-
-def emd_exact(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """EMD of each pair by the Hungarian method (scipy, on the CPU, float64):
-    ``x``, ``y`` [B, P, 3] -> [B]. Cubic in P: about a second a pair at P = 2048."""
-    from scipy.optimize import linear_sum_assignment
-
-    costs = []
-    for p, q in zip(x.detach().cpu().double(), y.detach().cpu().double(), strict=True):
-        cost = torch.cdist(p, q, compute_mode="donot_use_mm_for_euclid_dist").numpy()
-        rows, cols = linear_sum_assignment(cost)
-        costs.append(cost[rows, cols].mean())
-    return torch.tensor(costs, dtype=torch.float64)
-
-
-def emd_approx(x: torch.Tensor, y: torch.Tensor, tolerance: float = EMD_TOLERANCE) -> torch.Tensor:
-    """EMD of each pair by :func:`auction`, batched on the tensors' device: ``x``, ``y``
-    [B, P, 3] -> [B], at most ``tolerance`` (a share) above the exact value, never below."""
-    cost = torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist")
-    match = auction(cost, tolerance)
-    return cost.gather(2, match[..., None])[..., 0].mean(1)
-
-
-def auction(
-    cost: torch.Tensor, tolerance: float = EMD_TOLERANCE, factor: float = 5.0
-) -> torch.Tensor:
-    """A bijection of nearly least total cost for each of B square cost matrices at once.
-
-    :param cost: [B, n, n] finite cost of matching row i to column j.
-    :param tolerance: the share by which the mean matched cost may exceed the least one.
-    :param factor: how many times smaller the increment becomes from one phase to the next.
-    :returns: [B, n] int64, the column matched to each row (a permutation per matrix).
-
-    Bertsekas' auction with epsilon scaling: rows bid for columns at prices, raising the
-    price of the column they want most by how much more they want it than their second
-    choice, plus an increment eps. An auction that ends at increment eps is within n * eps of
-    the least total cost (Bertsekas 1988). Each matrix ends at eps = ``tolerance`` times a
-    lower bound of its least mean cost (every row's cheapest entry, or every column's,
-    averaged), so its mean matched cost is within ``tolerance`` of the least; or at
-    :data:`AUCTION_FLOOR` of its largest cost where that bound is smaller (identical clouds).
-    Eps starts at a quarter of the largest cost and shrinks ``factor``-fold per phase, the
-    prices carried over: one phase at the final eps from zero prices would take far more
-    rounds (price wars of eps-sized steps).
-    """
-    if not bool(torch.isfinite(cost).all()):
-        raise MdError("EMD needs finite coordinates; a cloud has NaN or infinite points")
-    count, n, _ = cost.shape
-    if n == 1:
-        return torch.zeros(count, 1, dtype=torch.int64, device=cost.device)
-    lower = torch.maximum(cost.amin(2).mean(1), cost.amin(1).mean(1))
-    top = cost.amax((1, 2))
-    final = torch.maximum(tolerance * lower, AUCTION_FLOOR * top)
-    eps = torch.maximum(top / 4, final)
-    price = cost.new_zeros(count, n)
-    match = torch.full((count, n), -1, dtype=torch.int64, device=cost.device)  # row -> column
-    holder = torch.full((count * n,), -1, dtype=torch.int64, device=cost.device)  # column -> row
-    while True:
-        settled = (match >= 0).all(1)
-        finer = settled & (eps > final)
-        if finer.any():
-            eps = torch.where(finer, torch.maximum(eps / factor, final), eps)
-            # prices matter only relative to each other: keep them small against eps
-            price -= price.amin(1, keepdim=True)
-            match[finer] = -1
-            holder.view(count, n)[finer] = -1
-        elif settled.all():
-            return match
-        _bid_round(cost, price, eps, match, holder)
-
-
-def _bid_round(
-    cost: torch.Tensor,
-    price: torch.Tensor,
-    eps: torch.Tensor,
-    match: torch.Tensor,
-    holder: torch.Tensor,
-) -> None:
-    """One Jacobi round of :func:`auction`, in place: every unmatched row bids for its best
-    column; each column goes to its highest bidder, whose bid becomes its price, and the row
-    that held it becomes unmatched.
-
-    :param cost: [B, n, n]. :param price: [B, n]. :param eps: [B].
-    :param match: [B, n] column of each row, -1 if none. :param holder: [B * n] row of each
-        column (flattened), -1 if none.
-    """
-    count, n, _ = cost.shape
-    entry, row = (match < 0).nonzero(as_tuple=True)
-    least, column = (cost[entry, row] + price[entry]).topk(2, dim=1, largest=False)
-    best = column[:, 0]
-    bid = price[entry, best] + (least[:, 1] - least[:, 0]) + eps[entry]
-    slot = entry * n + best
-    highest = torch.full_like(price.view(-1), -torch.inf).scatter_reduce(0, slot, bid, "amax")
-    top = bid == highest[slot]
-    # equal highest bids: the highest row index wins, so each column goes to exactly one row
-    winner = torch.full_like(holder, -1).scatter_reduce(0, slot[top], row[top], "amax")
-    won = top & (winner[slot] == row)
-    entry, row, best, slot, bid = entry[won], row[won], best[won], slot[won], bid[won]
-    evicted = holder[slot]
-    held = evicted >= 0
-    match[entry[held], evicted[held]] = -1
-    holder[slot] = row
-    match[entry, row] = best
-    price.view(-1)[slot] = bid
 
 
 def _pairwise(
@@ -453,7 +223,8 @@ def evaluate(
     """MMD, COV and 1-NNA under CD and EMD, and JSD, of generated shapes against references,
     in the reported scales (:data:`SCALES`). ``.as_dict()`` gives the seven keys.
 
-    :param gen: [N_s, P, 3] generated clouds, normalised (:func:`load_shapes` does it).
+    :param gen: [N_s, P, 3] generated clouds, normalised
+        (:func:`mdcore.eval.shapes.load_shapes` does it).
     :param ref: [N_r, P, 3] reference clouds, normalised likewise.
     :param emd: ``approx`` or ``exact`` (see :func:`pairwise_emd`).
     :param device: where the distances are computed.

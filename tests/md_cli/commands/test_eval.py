@@ -84,8 +84,8 @@ def test_a_cloud_with_too_few_points_is_one_line(md, mesh_folders, tmp_path):
     np.save(ref / "small.npy", np.random.default_rng(0).random((50, 3)))
     errors = _error_lines(md("eval", gen, ref, "--points", "64"))
     assert errors == [
-        f"Error: {ref / 'small.npy'}: 50 points, fewer than the 64 asked for; "
-        "ask for 50 or fewer (--points 50)"
+        f"Error: --points 64: {ref / 'small.npy'}: 50 points, fewer than asked for; "
+        "ask for 50 or fewer"
     ]
 
 
@@ -106,6 +106,6 @@ def test_help_has_an_example(md):
 
 def test_the_emd_choices_are_the_ones_evaluate_takes():
     from md_cli.commands import eval as eval_command
-    from mdcore.eval.generative import EMD_METHODS
+    from mdcore.eval.emd import EMD_METHODS
 
     assert eval_command.EMD_METHODS == EMD_METHODS

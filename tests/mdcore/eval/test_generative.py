@@ -6,51 +6,25 @@ import math
 import numpy as np
 import pytest
 import torch
-import trimesh
 
 from mdcore.errors import MdError
+from mdcore.eval.emd import EMD_TOLERANCE
 from mdcore.eval.generative import (
-    EMD_TOLERANCE,
     JSD_RESOLUTION,
-    auction,
-    emd_approx,
-    emd_exact,
     evaluate,
-    find_shapes,
     jsd,
-    load_shapes,
     mmd_cov,
-    normalise,
     occupancy,
     one_nna,
     pairwise_chamfer,
     pairwise_emd,
 )
-from mdcore.geometry.mesh_io import save_mesh
-
-
-def clouds(seed: int, n: int, points: int, dtype=torch.float64) -> torch.Tensor:
-    """[n, points, 3] random clouds, each its own anisotropic Gaussian: one distribution."""
-    g = torch.Generator().manual_seed(seed)
-    axes = 0.05 + 0.15 * torch.rand(n, 1, 3, generator=g, dtype=dtype)
-    return axes * torch.randn(n, points, 3, generator=g, dtype=dtype)
+from tests.mdcore.eval.helpers import clouds, emd_reference
 
 
 def chamfer_reference(x: np.ndarray, y: np.ndarray) -> float:
     d = ((x[:, None, :] - y[None, :, :]) ** 2).sum(-1)
     return d.min(1).mean() + d.min(0).mean()
-
-
-def least_mean_cost(cost: np.ndarray) -> float:
-    """The mean cost of the least bijection of a square cost matrix (scipy's assignment)."""
-    from scipy.optimize import linear_sum_assignment
-
-    rows, cols = linear_sum_assignment(cost)
-    return cost[rows, cols].mean()
-
-
-def emd_reference(x: np.ndarray, y: np.ndarray) -> float:
-    return least_mean_cost(np.sqrt(((x[:, None, :] - y[None, :, :]) ** 2).sum(-1)))
 
 
 def metrics_reference(
@@ -72,22 +46,6 @@ def metrics_reference(
         nearest = min(others, key=lambda j: d[k][j])
         correct += is_ref[nearest] == is_ref[k]
     return mmd, len(covered) / len(ref), correct / len(union)
-
-
-def test_normalise_centres_the_box_and_makes_its_longest_side_one():
-    g = torch.Generator().manual_seed(0)
-    points = torch.rand(3, 100, 3, generator=g) * torch.tensor([4.0, 1.0, 0.5]) + 7.0
-    out = normalise(points)
-    lo, hi = out.amin(1), out.amax(1)
-    assert torch.allclose((lo + hi) / 2, torch.zeros(3, 3), atol=1e-6)
-    assert torch.allclose((hi - lo).amax(1), torch.ones(3))
-    ratios = (hi - lo) / (points.amax(1) - points.amin(1))
-    assert torch.allclose(ratios, ratios[:, :1].expand(-1, 3))  # one scale on every axis
-    single = normalise(points[0])
-    assert torch.allclose(single, out[0])
-    assert torch.allclose(normalise(points * 1e-3), out, atol=1e-5)  # small shapes grow
-    with pytest.raises(MdError, match="coincide"):
-        normalise(torch.ones(5, 3))
 
 
 def test_pairwise_chamfer_equals_brute_force():
@@ -118,27 +76,6 @@ def test_cd_metrics_equal_a_direct_computation():
         "nna_emd",
         "jsd",
     }
-
-
-def test_approximate_emd_is_within_its_tolerance_of_the_exact_matching():
-    g = torch.Generator().manual_seed(5)
-    x = torch.rand(6, 256, 3, generator=g) - 0.5
-    y = torch.stack(
-        [
-            torch.rand(256, 3, generator=g) - 0.5,  # an unrelated cloud
-            x[1] + 0.01 * torch.randn(256, 3, generator=g),  # jittered
-            x[2] + torch.tensor([0.2, 0.0, -0.1]),  # shifted
-            x[3] * torch.tensor([1.3, 0.7, 1.0]),  # stretched
-            x[4] + 0.1 * torch.sin(6 * x[4]),  # bent
-            x[5][torch.randperm(256, generator=g)],  # the same points, reordered
-        ]
-    )
-    approx, exact = emd_approx(x, y).double(), emd_exact(x, y)
-    assert (exact[:5] > 0.005).all()
-    assert exact[5] == 0 and approx[5] < 1e-5
-    # the cost of a true bijection: never below the least one, and within the bound above it
-    assert (approx[:5] >= exact[:5] * (1 - 1e-5)).all()
-    assert (approx[:5] <= exact[:5] * (1 + EMD_TOLERANCE) + 1e-6).all()
 
 
 def test_emd_metrics_equal_a_direct_computation():
@@ -178,22 +115,6 @@ def test_evaluate_refuses_sets_it_cannot_compare():
     for gen, ref in ((x, bad), (bad, x)):
         with pytest.raises(MdError, match="^a cloud has NaN or infinite points$"):
             evaluate(gen, ref)
-    with pytest.raises(MdError, match="EMD needs finite coordinates"):
-        emd_approx(x, bad)
-
-
-@pytest.mark.parametrize("n", [1, 2, 3, 5])
-def test_auction_of_tiny_matrices_is_a_near_least_permutation(n):
-    g = torch.Generator().manual_seed(n)
-    # matrices of very different scales in one batch: each ends at its own increment
-    scale = 10.0 ** torch.linspace(-4, 3, 16, dtype=torch.float64)[:, None, None]
-    cost = torch.rand(16, n, n, generator=g, dtype=torch.float64) * scale
-    match = auction(cost)
-    assert match.shape == (16, n) and match.dtype == torch.int64
-    for c, m in zip(cost.numpy(), match.numpy(), strict=True):
-        assert sorted(m) == list(range(n))
-        least = least_mean_cost(c)
-        assert least <= c[np.arange(n), m].mean() <= least * (1 + EMD_TOLERANCE) + 1e-12
 
 
 def test_pairwise_emd_methods_agree_and_fill_symmetric_matrices():
@@ -280,71 +201,3 @@ def test_occupancy_counts_each_point_at_its_nearest_grid_point():
     assert counts.sum() == 3 and counts[0] == 1
     assert counts[JSD_RESOLUTION**2] == 1  # x-major: one step along x
     assert counts[-1] == 1  # outside the cube: counted at the border
-
-
-@pytest.fixture
-def shape_folder(tmp_path):
-    folder = tmp_path / "shapes"
-    box = trimesh.creation.box((4.0, 1.0, 2.0)).apply_translation([3.0, -2.0, 1.0])
-    save_mesh(box, folder / "a_box.obj")
-    save_mesh(trimesh.creation.icosphere(2, radius=3.0), folder / "nested" / "b_ball.ply")
-    np.save(folder / "c_cloud.npy", np.random.default_rng(0).normal(size=(300, 3)) * 5 + 2)
-    (folder / "notes.txt").write_text("not a shape")
-    return folder
-
-
-def test_load_shapes_normalises_samples_and_subsamples(shape_folder):
-    paths = find_shapes(shape_folder)
-    assert [p.name for p in paths] == ["a_box.obj", "c_cloud.npy", "b_ball.ply"]
-    shapes = load_shapes(paths, 128, seed=3)
-    assert shapes.shape == (3, 128, 3) and shapes.dtype == torch.float32
-    assert shapes.abs().max() <= 0.5 + 1e-6
-    box = shapes[0]
-    assert (box.amax(0) - box.amin(0)).tolist() == pytest.approx([1.0, 0.25, 0.5], abs=0.05)
-    cloud = normalise(torch.as_tensor(np.load(paths[1]))).float()
-    rows = {tuple(p) for p in cloud.tolist()}
-    assert all(tuple(p) in rows for p in shapes[1].tolist())  # a subset of the cloud's points
-    assert len({tuple(p) for p in shapes[1].tolist()}) == 128  # drawn without replacement
-    assert torch.equal(load_shapes(paths, 128, seed=3), shapes)
-    assert not torch.equal(load_shapes(paths, 128, seed=4), shapes)
-    whole = load_shapes(paths[1:2], 300)[0]
-    assert torch.allclose(whole, cloud)  # exactly P points: the cloud as it is
-
-
-#: .npy clouds load_shapes refuses (asked for 64 points): name -> (array, reason)
-NPY_REFUSALS = {
-    "few": (np.random.default_rng(0).random((10, 3)), "10 points, fewer than the 64"),
-    "flat": (np.zeros((100, 2)), r"expected a point cloud of shape \[N, 3\]"),
-    "nan": (np.full((100, 3), np.nan), "the cloud has NaN or infinite coordinates"),
-    "pickled": (np.array([{"points": 1}] * 100, dtype=object), r"unreadable \.npy file \(.*pickle"),
-    "one_point": (np.ones((100, 3)), "all points coincide"),
-}
-
-
-@pytest.mark.parametrize("name", NPY_REFUSALS)
-def test_a_refused_cloud_is_named_with_the_reason(tmp_path, name):
-    array, reason = NPY_REFUSALS[name]
-    path = tmp_path / f"{name}.npy"
-    np.save(path, array, allow_pickle=True)
-    with pytest.raises(MdError, match=rf"{name}\.npy: {reason}"):
-        load_shapes([path], 64)
-
-
-def test_shape_errors_name_the_file(tmp_path):
-    with pytest.raises(MdError, match="no shapes"):
-        find_shapes(tmp_path)
-    bad = tmp_path / "bad.obj"
-    bad.write_text("this is not a mesh\n")
-    with pytest.raises(MdError, match=r"bad\.obj"):
-        load_shapes([bad], 64)
-    truncated = tmp_path / "truncated.npy"
-    np.save(truncated, np.random.default_rng(0).random((10, 3)))
-    truncated.write_bytes(truncated.read_bytes()[:100])
-    with pytest.raises(MdError, match=r"truncated\.npy: unreadable \.npy file"):
-        load_shapes([truncated], 8)
-    with pytest.raises(MdError, match=r"truncated\.npy: not a folder"):
-        find_shapes(truncated)
-    points_only = tmp_path / "points.obj"
-    points_only.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
-    with pytest.raises(MdError, match=r"points\.obj: .*(no faces|zero faces|point cloud)"):
-        load_shapes([points_only], 64)
