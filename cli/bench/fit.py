@@ -9,13 +9,15 @@ import time
 
 import click
 
+from md_cli import components
 from md_cli.bench.table import sync, text_table
 from md_cli.options import ManyValues, component_option, device_option, fit_settings_option
 from md_cli.progress import shape_bar
 from mdcore import registry
 from mdcore.eval.surface_quality import surface_quality
 from mdcore.fit.config import PRESETS, FitConfig, fit_config
-from mdcore.fit.fitter import make_fitter, make_target
+from mdcore.fit.fitter import Fitter
+from mdcore.fit.targets import make_target
 from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.procedural import make_instance
 
@@ -116,16 +118,15 @@ def command(
     lengths = iters or (None,)
     header = ("grid", "batch", "iters", "device", "s/shape", "shapes/s", "chamfer", "unfitted")
     lines = [(*header, "ratio", "NC", "F@1%")]
+    backends = (components.extractor(extractor, device), components.renderer(renderer, device))
     with shape_bar(len(res) * len(batch) * len(lengths) * count, "bench fit") as bar:
         for r in res:
             tet_grid = registry.get("grid", grid_name)(resolution=r)
             warm = fit_config(preset, **{**overrides, "iters_sdf": 2, "iters_offsets": 2})
-            make_fitter(tet_grid, warm, device, renderer, extractor).fit(
-                [make_target(meshes[0], warm, device)]
-            )
+            Fitter(tet_grid, *backends, warm, device).fit([make_target(meshes[0], warm, device)])
             for length in lengths:
                 config = fit_config(preset, iters=length, **overrides)
-                fitter = make_fitter(tet_grid, config, device, renderer, extractor)
+                fitter = Fitter(tet_grid, *backends, config, device)
                 for b in batch:
                     seconds, cds, cd0s, quality = _fit_all(
                         fitter, meshes, config, b, device, bar, points

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 import click
 from tqdm import tqdm
 
+from md_cli import components
 from md_cli.options import component_option, device_option, fit_settings_option
 from md_cli.progress import shape_bar
 from mdcore import registry
@@ -79,16 +80,21 @@ def command(
     """
     # imported here: torch and trimesh, which md --help need not wait for
     from mdcore.fit.dataset import FitInterrupted, FitStopped, Shard, check_same_grid, find_sources
-    from mdcore.fit.fitter import make_fitter
+    from mdcore.fit.fitter import Fitter
 
-    run_device = device
     config = fit_config(preset, iters=iters, **{"init": init, **settings})
     take = Shard.parse(shard or _default_shard())
     sources = find_sources(inputs)
     grid_name = registry.pick("grid", grid, device)
     tet_grid = registry.get("grid", grid_name)(resolution=int(res) if res.isdigit() else res)
     ensure_folder(out)  # a file or an unwritable folder fails now, not after the first fit
-    fitter = make_fitter(tet_grid, config, run_device, renderer=renderer, extractor=extractor)
+    fitter = Fitter(
+        tet_grid,
+        components.extractor(extractor, device),
+        components.renderer(renderer, device),
+        config,
+        device,
+    )
     check_same_grid(out, fitter)  # before the progress bar starts
     try:
         summary = _fit(sources, out, fitter, batch, take)

@@ -24,7 +24,7 @@ def view_signs(verts: torch.Tensor, views, spacing: float) -> torch.Tensor:
     """The sign each target's views give each vertex.
 
     :param verts: [V, 3] world positions.
-    :param views: :class:`mdcore.fit.fitter.Views` with leading dims [B, K].
+    :param views: :class:`mdcore.fit.targets.Views` with leading dims [B, K].
     :param spacing: the lattice step (world units).
     :returns: [B, V] float: +1 outside, -1 inside, 0 undecided.
     """

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass, fields, replace
+from typing import ClassVar
 
-from mdcore.errors import MdError
+from mdcore.config import StrictConfig
+from mdcore.errors import FieldError
 from mdcore.geometry.tetgrid import DEFAULT_DEFORM_SCALE
 
 #: the views ``md complete --mesh FILE --view K`` takes: K of this many around the shape
@@ -16,12 +18,26 @@ ORBIT_ELEVATION_DEG = 20.0
 NORMAL_RESOLUTION = 64
 
 
+#: the ways a fit's SDF starts (mdcore.fit.initial_sdf)
+INITS = ("winding", "random")
+
+#: settings that must be above zero; every other number must not be below it
+_POSITIVE = (
+    *("views", "view_bank", "image_size", "camera_fov_deg", "chamfer_points", "eval_points"),
+    "deform_scale",  # a record of scale 0 is refused at the write, after the fit
+)
+
+
 @dataclass(frozen=True)
-class FitConfig:
+class FitConfig(StrictConfig):
     """How a shape is fitted. Defaults chosen by measurement (docs/fitting.md).
 
     Distances in the losses are measured in lattice steps, so the weights hold at every R.
+    Every record keeps the config it was fitted with in its ``fit_config`` metadata
+    (:meth:`~mdcore.config.StrictConfig.to_dict`).
     """
+
+    KIND: ClassVar[str] = "fit config"
 
     init: str = "winding"  # "winding": signs from the source mesh; "random": the paper's
     iters_sdf: int = 60  # pass 1: SDF values (offsets too with offsets_in_pass1)
@@ -59,12 +75,23 @@ class FitConfig:
     deform_scale: float = DEFAULT_DEFORM_SCALE
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        if self.init not in INITS:
+            raise FieldError("init", self.init, f"use {' or '.join(INITS)}")
+        for f in fields(self):
+            value = getattr(self, f.name)
+            for number in value if isinstance(value, tuple) else (value,):
+                if isinstance(number, bool) or not isinstance(number, int | float):
+                    continue
+                if not math.isfinite(number):
+                    raise FieldError(f.name, value, "must be a finite number")
+                if number < 0 or (number == 0 and f.name in _POSITIVE):
+                    bound = "above 0" if f.name in _POSITIVE else "0 or more"
+                    raise FieldError(f.name, value, f"must be {bound}")
+
     def normal_weight(self, resolution: int) -> float:
         """``w_normal`` at grid resolution R: scaled by (R/64)^2 below R=64."""
         return self.w_normal * min(1.0, (resolution / NORMAL_RESOLUTION) ** 2)
-
-    def as_dict(self) -> dict:
-        return asdict(self)
 
 
 PRESETS: dict[str, FitConfig] = {
@@ -77,56 +104,42 @@ PRESETS: dict[str, FitConfig] = {
 
 def fit_config(preset: str = "default", *, iters: int | None = None, **overrides) -> FitConfig:
     """The preset with ``overrides`` (``None`` values ignored); ``iters`` sets the steps of
-    both passes together, split in the preset's proportion."""
+    both passes together, split in the preset's proportion.
+
+    :raises FieldError: an unknown preset, a setting out of range.
+    """
     if preset not in PRESETS:
-        raise MdError(f"unknown fit preset {preset!r}; known: {', '.join(PRESETS)}")
+        raise FieldError("preset", preset, f"use one of {', '.join(PRESETS)}")
     config = replace(PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None})
-    if config.init not in ("winding", "random"):
-        raise MdError(f"unknown --init {config.init!r}; use winding or random")
-    _check_ranges(config)
     if iters is not None:
         first = round(iters * config.iters_sdf / (config.iters_sdf + config.iters_offsets))
         config = replace(config, iters_sdf=first, iters_offsets=iters - first)
     return config
 
 
-#: settings that must be above zero; every other number must not be below it
-_POSITIVE = (
-    *("views", "view_bank", "image_size", "camera_fov_deg", "chamfer_points", "eval_points"),
-    "deform_scale",  # a record of scale 0 is refused at the write, after the fit
-)
-
-
-def _check_ranges(config: FitConfig) -> None:
-    for name, value in asdict(config).items():
-        for number in value if isinstance(value, tuple) else (value,):
-            if isinstance(number, bool) or not isinstance(number, int | float):
-                continue
-            if not math.isfinite(number):
-                raise MdError(f"fit setting {name}={number}: must be a finite number")
-            if number < 0 or (number == 0 and name in _POSITIVE):
-                bound = "above 0" if name in _POSITIVE else "0 or more"
-                raise MdError(f"fit setting {name}={number}: must be {bound}")
-
-
-def parse_settings(pairs: tuple[str, ...] | list[str]) -> dict:
+def parse_settings(settings: tuple[str, ...] | list[str]) -> dict:
     """``FIELD=VALUE`` strings (``md fit --set``) as FitConfig overrides, each value read as
-    its field's type: ``w_normal=2``, ``offsets_in_pass1=true``, ``sdf_reg=0.1,0.005``."""
+    its field's type: ``w_normal=2``, ``offsets_in_pass1=true``, ``sdf_reg=0.1,0.005``.
+
+    :raises FieldError: of ``settings``, naming the string that cannot be read.
+    """
     defaults = FitConfig()
     known = {f.name for f in fields(FitConfig)}
-    settings = {}
-    for pair in pairs:
+    overrides = {}
+    for pair in settings:
         name, sep, text = pair.partition("=")
         name = name.strip()
         if not sep:
-            raise MdError(f"--set {pair!r}: write FIELD=VALUE, e.g. --set w_normal=2")
+            raise FieldError("settings", pair, "write FIELD=VALUE, e.g. w_normal=2")
         if name not in known:
-            raise MdError(f"--set {name}: no such fit setting; known: {', '.join(sorted(known))}")
-        settings[name] = _parse_value(name, text.strip(), getattr(defaults, name))
-    return settings
+            raise FieldError(
+                "settings", pair, f"no fit setting {name}; known: {', '.join(sorted(known))}"
+            )
+        overrides[name] = _parse_value(pair, text.strip(), getattr(defaults, name))
+    return overrides
 
 
-def _parse_value(name: str, text: str, default):
+def _parse_value(pair: str, text: str, default):
     kind = type(default)
     try:
         if kind is bool:
@@ -138,7 +151,7 @@ def _parse_value(name: str, text: str, default):
         return kind(text)
     except ValueError:
         expected = f"{len(default)} comma-separated numbers" if kind is tuple else _EXPECTED[kind]
-        raise MdError(f"--set {name}={text}: expected {expected}") from None
+        raise FieldError("settings", pair, f"expected {expected}") from None
 
 
 _BOOLS = {"true": True, "1": True, "false": False, "0": False}

@@ -20,8 +20,9 @@ from pathlib import Path
 import torch
 
 from mdcore.atomic import WriteError, clean_stale_temps, ensure_folder
-from mdcore.errors import MdError, MeshError
-from mdcore.fit.fitter import Fitter, Target, make_target
+from mdcore.errors import FieldError, MdError, MeshError
+from mdcore.fit.fitter import Fitter
+from mdcore.fit.targets import Target, make_target
 from mdcore.geometry.mesh_io import READ_FORMATS, load_mesh
 from mdcore.records.manifest import (
     Manifest,
@@ -44,16 +45,20 @@ from mdcore.render.sheets import render_sheet
 
 @dataclass(frozen=True)
 class Shard:
-    """Take every ``count``-th shape starting at ``index`` (``--shard index/count``)."""
+    """Take every ``count``-th shape starting at ``index`` (``md fit --shard index/count``)."""
 
     index: int = 0
     count: int = 1
 
     @classmethod
-    def parse(cls, text: str) -> Shard:
-        match = re.fullmatch(r"(\d+)/(\d+)", text.strip())
+    def parse(cls, shard: str) -> Shard:
+        """The shard ``i/n`` names.
+
+        :raises FieldError: of ``shard``, not of that form or ``i`` not below ``n``.
+        """
+        match = re.fullmatch(r"(\d+)/(\d+)", shard.strip())
         if not match or not 0 <= int(match[1]) < int(match[2]):
-            raise MdError(f"--shard {text!r}: expected i/n with 0 <= i < n, e.g. 0/4")
+            raise FieldError("shard", shard, "expected i/n with 0 <= i < n, e.g. 0/4")
         return cls(int(match[1]), int(match[2]))
 
     def select(self, items: Sequence) -> list:
@@ -206,18 +211,15 @@ def check_same_grid(out: Path, fitter: Fitter, index: ManifestIndex | None = Non
             continue  # refitted when its turn comes
         key = f"{header['grid']}-{header['resolution']}"
         if key != grid.key:
-            same = f"--res {header['resolution']}"
-            if header["grid"] != grid.name:
-                same = f"--grid {header['grid']} {same}"
             raise MdError(
                 f"{out} holds {key} records ({entry['record']}), this fit is on {grid.key}; "
-                f"fit with {same} or give another --out"
+                "refit with the grid those records have, or write to another folder"
             )
         if header["deform_scale"] != scale:
             raise MdError(
                 f"{out} holds records of deform scale {header['deform_scale']}, this fit's is "
-                f"{scale}; fit with the --preset or --set deform_scale those had, or give "
-                "another --out"
+                f"{scale}; refit with the deform scale those records have, or write to "
+                "another folder"
             )
         return
 
@@ -336,7 +338,7 @@ class _Run:
                 "chamfer": result.chamfer,
                 "chamfer_unfitted": result.chamfer_unfitted,
                 "seconds": seconds,
-                "fit_config": config.as_dict(),
+                "fit_config": config.to_dict(),
             },
         )
         written = save_record(self.out / source.record, record)

@@ -5,8 +5,8 @@ silhouette and chamfer losses with the SDF edge regulariser; (2) SDFs frozen to 
 (±1), offsets only, same losses. Several shapes are optimised together (a batch) so that a
 GPU stays busy; every loss is a per-shape mean, so shapes do not interact.
 
-A target is a whole mesh (:func:`make_target`) or fixed views alone, such as one depth image
-(:mod:`mdcore.fit.one_view`): then only the image losses of those views apply.
+What a shape is fitted to is a :class:`~mdcore.fit.targets.Target`; where its SDF starts,
+:func:`~mdcore.fit.initial_sdf.initial_sdf`.
 """
 
 from __future__ import annotations
@@ -21,160 +21,29 @@ import torch.nn.functional as F
 from mdcore.errors import MdError
 from mdcore.fit.carving import sign_loss, view_signs
 from mdcore.fit.config import FitConfig
+from mdcore.fit.initial_sdf import initial_sdf
+from mdcore.fit.targets import Target, Views
 from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.packed import host_ints
 from mdcore.geometry.surface_points import (
-    boundary_samples,
     chamfer,
     nearest,
     sample_oriented_surfaces,
     sample_surface,
-    winding_numbers,
 )
 from mdcore.geometry.tetgrid import TetGrid
 from mdcore.render.cameras import Cameras, random_cameras
 
 
 @dataclass(eq=False)
-class Views:
-    """Images a fit matches and their cameras; leading dims [B, K] (shape, view) for a
-    batch, [K] for one target.
-
-    :ivar cameras: [B, K].
-    :ivar depth: [B, K, L, H, W] view depth, ``BACKGROUND_DEPTH`` where nothing is seen.
-    :ivar mask: [B, K, L, H, W] coverage in [0, 1].
-    """
-
-    cameras: Cameras
-    depth: torch.Tensor
-    mask: torch.Tensor
-
-
-@dataclass(eq=False)
-class Target:
-    """What one shape is fitted to, on the fitting device.
-
-    :ivar mesh: the normalised source mesh (None for a target of views alone).
-    :ivar points: [P, 3] pool of samples on the boundary of its solid
-        (:func:`~mdcore.geometry.surface_points.boundary_samples`) for the chamfer and normal
-        terms; None: neither term.
-    :ivar normals: [P, 3] the unit normals of ``points``' faces (None with ``points``).
-    :ivar views: fixed views to match (cameras [K], depth and mask [K, L, H, W]); None: a
-        bank of random views rendered from ``mesh``.
-    :ivar sdf: [V] starting SDF values; None: from the config's ``init``.
-    """
-
-    mesh: Mesh | None
-    points: torch.Tensor | None
-    normals: torch.Tensor | None = None
-    views: Views | None = None
-    sdf: torch.Tensor | None = None
-
-
-@dataclass(eq=False)
 class FitResult:
+    """One shape's fit: its grid state and how near its surface came to the target's."""
+
     sdf: torch.Tensor  # [V] ±1
     deform: torch.Tensor  # [V, 3] in [-1, 1], 0 where no tet makes surface
     chamfer: float
     chamfer_unfitted: float
     losses: dict[str, float] = field(default_factory=dict)
-
-
-def make_target(mesh: Mesh, config: FitConfig, device: torch.device) -> Target:
-    if mesh.num_faces == 0:
-        raise MdError("the mesh has no faces")
-    mesh = mesh.to(device)
-    generator = torch.Generator(device=device).manual_seed(config.seed)
-    # one pool serves the per-step draws and the reported chamfer
-    points, normals = boundary_samples(mesh.verts, mesh.faces, config.eval_points, generator)
-    return Target(mesh, points, normals)
-
-
-#: with no grid vertex inside a shape, the vertices this near its surface (in lattice steps)
-#: start inside
-THIN_STEPS = 0.5
-
-
-def initial_sdf(grid: TetGrid, targets: Sequence[Target], config: FitConfig) -> torch.Tensor:
-    """[B, V] starting SDF values in lattice steps, clamped to [-1, 1].
-
-    ``winding``: the sign from the source's generalised winding number at each grid vertex
-    and the magnitude from the distance to its surface, so the first extraction already lies
-    close to the shape; ``random``: small uniform noise, as the paper.
-    """
-    if targets[0].sdf is not None:
-        return torch.stack([target.sdf for target in targets])
-    device = targets[0].points.device
-    if config.init == "random":
-        generator = torch.Generator(device=device).manual_seed(config.seed)
-        return (
-            torch.rand(len(targets), grid.num_verts, generator=generator, device=device) - 0.5
-        ) * 0.2
-    verts = grid.tensors(device).verts
-    rows = []
-    for target in targets:
-        distance = (verts - target.points[nearest(verts, target.points)]).norm(dim=1)
-        inside = inside_vertices(grid, target.mesh, distance)
-        if not inside.any():
-            # a shape thinner than the lattice everywhere holds no vertex: start from the
-            # vertices nearest its surface, a sheet that the offsets can then pull onto it
-            inside = distance <= max(float(distance.min()), THIN_STEPS * grid.spacing)
-        steps = (distance / grid.spacing).clamp(max=1.0)
-        rows.append(torch.where(inside, -steps, steps).clamp_min_(-1.0))
-    return torch.stack(rows)
-
-
-def inside_vertices(
-    grid: TetGrid, mesh: Mesh, distance: torch.Tensor, samples: int = 16
-) -> torch.Tensor:
-    """[V] bool: the mesh's generalised winding number exceeds 0.5 at each grid vertex.
-
-    The winding number costs V x F, minutes on the CPU for a 20k-face mesh at R=64, so it
-    is evaluated exactly only near the surface. A grid edge whose ends both lie farther than
-    half its length (plus a margin for the sampled ``distance``) cannot cross the surface, so
-    the far vertices fall into regions of one side each; ``samples`` random vertices of a
-    region decide it, and a region whose samples disagree (a hole lets the winding number
-    drift) is evaluated whole.
-
-    :param distance: [V] distance of each grid vertex to points sampled on the surface.
-    """
-    import numpy as np
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    ends = grid.edges
-    on_cpu = grid.tensors("cpu")
-    longest = float(
-        (on_cpu.verts[on_cpu.edges[:, 0]] - on_cpu.verts[on_cpu.edges[:, 1]]).norm(dim=1).max()
-    )
-    far = (distance > longest / 2 + 2 * grid.spacing).cpu().numpy()
-    verts = grid.tensors(distance.device).verts
-    joined = ends[far[ends[:, 0]] & far[ends[:, 1]]]
-    graph = coo_matrix(
-        (np.ones(len(joined), dtype=np.int8), (joined[:, 0], joined[:, 1])),
-        shape=(grid.num_verts, grid.num_verts),
-    )
-    regions, region = connected_components(graph, directed=False)
-
-    # up to `samples` random far vertices per region: rank within region after a shuffle
-    shuffled = np.random.default_rng(0).permutation(np.flatnonzero(far))
-    by_region = shuffled[np.argsort(region[shuffled], kind="stable")]
-    _, first, inverse = np.unique(region[by_region], return_index=True, return_inverse=True)
-    picked = by_region[np.arange(len(by_region)) - first[inverse] < samples]
-    votes = _winding_inside(verts[torch.as_tensor(picked, device=verts.device)], mesh)
-    votes = votes.cpu().numpy()
-    yes = np.bincount(region[picked], weights=votes, minlength=regions)
-    asked = np.bincount(region[picked], minlength=regions)
-    decided = far & ((yes == 0) | (yes == asked))[region]
-
-    inside = torch.as_tensor(decided & (yes > 0)[region])
-    exact = torch.as_tensor(np.flatnonzero(~decided))
-    inside[exact] = _winding_inside(verts[exact.to(verts.device)], mesh).cpu()
-    return inside.to(distance.device)
-
-
-def _winding_inside(points: torch.Tensor, mesh: Mesh) -> torch.Tensor:
-    return winding_numbers(points, mesh.verts, mesh.faces) > 0.5
 
 
 def sdf_edge_regulariser(grid: TetGrid, sdf: torch.Tensor) -> torch.Tensor:
@@ -432,25 +301,3 @@ class Fitter:
                 found.append(chamfer(ours, targets[b].points[:n]))
         values[rows] = torch.stack(found)
         return values.tolist()
-
-
-def make_fitter(
-    grid: TetGrid,
-    config: FitConfig,
-    device: torch.device,
-    renderer: str = "auto",
-    extractor: str = "auto",
-) -> Fitter:
-    """A :class:`Fitter` with the named extractor and renderer (``auto``: what the registry
-    picks for ``device``)."""
-    from mdcore import registry
-
-    extractor = registry.pick("extractor", extractor, device)
-    renderer = registry.pick("renderer", renderer, device)
-    return Fitter(
-        grid,
-        registry.get("extractor", extractor)(),
-        registry.get("renderer", renderer)(device=device),
-        config,
-        device,
-    )

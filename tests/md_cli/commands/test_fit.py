@@ -57,11 +57,14 @@ def test_fit_records_failures_and_resumes(cli, tmp_path):
 
     before = (out / "manifest.jsonl").read_bytes()
     (shapes / "box2.obj").write_bytes((shapes / "box1.obj").read_bytes())
-    for option, value, fix in [("--res", "12", "--res 8"), ("--set", "deform_scale=0.3", "")]:
+    for option, value, fix in [
+        ("--res", "12", "holds bcc-8 records (box0.safetensors), this fit is on bcc-12"),
+        ("--set", "deform_scale=0.3", "this fit's is 0.3; refit with the deform scale"),
+    ]:
         other = invoke(cli, "fit", str(shapes), "--out", str(out), *FAST, option, value)
         assert other.exit_code == 1
         assert other.output.splitlines()[-1].startswith(f"Error: {out} holds ")
-        assert fix in other.output and "or give another --out" in other.output
+        assert fix in other.output and other.output.endswith("or write to another folder\n")
     assert (out / "manifest.jsonl").read_bytes() == before  # nothing fitted into the folder
 
 
@@ -130,7 +133,7 @@ def test_bad_input_is_one_error_line(cli, tmp_path):
     result = CliRunner().invoke(
         cli, ["fit", str(tmp_path), "--out", str(tmp_path / "o"), "--shard", "2/2"]
     )
-    assert result.output.startswith("Error: --shard '2/2'")
+    assert result.output == "Error: --shard 2/2: expected i/n with 0 <= i < n, e.g. 0/4\n"
     result = CliRunner().invoke(cli, ["extract", str(tmp_path / "x.safetensors"), "-o", "m.obj"])
     assert result.output == f"Error: {tmp_path / 'x.safetensors'}: no such grid record\n"
 
@@ -184,7 +187,7 @@ def test_bench_fit_takes_set_and_refuses_a_bad_one_before_fitting(cli):
     assert row.split()[2] == "2+3=5"
     bad = invoke(cli, *args, "--set", "image_size=0")
     assert bad.exit_code == 1
-    assert bad.output == "Error: fit setting image_size=0: must be above 0\n"
+    assert bad.output == "Error: image_size=0: must be above 0\n"
 
 
 # hostile input: each is one line naming the path and the fix, never a traceback ----------
@@ -212,17 +215,17 @@ def test_out_that_is_a_file_is_refused_before_any_work(cli, tmp_path):
         (["--device", "meta"], "Error: --device meta: md runs on cpu or cuda; use auto, cpu"),
         (["--res", "100000"], "Error: bcc resolution 100000 is above the limit of 256: its "),
         (["--res", "abc"], "Error: unknown bcc resolution 'abc'"),
-        (["--set", "w_normal"], "Error: --set 'w_normal': write FIELD=VALUE"),
-        (["--set", "w_nrmal=2"], "Error: --set w_nrmal: no such fit setting; known: camera_"),
+        (["--set", "w_normal"], "Error: --set w_normal: write FIELD=VALUE, e.g. w_normal=2"),
+        (["--set", "w_nrmal=2"], "Error: --set w_nrmal=2: no fit setting w_nrmal; known: camera_"),
         (["--set", "w_normal=abc"], "Error: --set w_normal=abc: expected a number"),
         (["--set", "views=2.5"], "Error: --set views=2.5: expected a whole number"),
         (["--set", "sdf_reg=0.1"], "Error: --set sdf_reg=0.1: expected 2 comma-separated"),
         (["--set", "offsets_in_pass1=yes"], "Error: --set offsets_in_pass1=yes: expected true"),
-        (["--set", "lr_sdf=-1"], "Error: fit setting lr_sdf=-1.0: must be 0 or more"),
-        (["--set", "views=0"], "Error: fit setting views=0: must be above 0"),
-        (["--set", "deform_scale=0"], "Error: fit setting deform_scale=0.0: must be above 0"),
-        (["--set", "w_depth=nan"], "Error: fit setting w_depth=nan: must be a finite number"),
-        (["--set", "sdf_reg=0.1,-1"], "Error: fit setting sdf_reg=-1.0: must be 0 or more"),
+        (["--set", "lr_sdf=-1"], "Error: lr_sdf=-1.0: must be 0 or more"),
+        (["--set", "views=0"], "Error: views=0: must be above 0"),
+        (["--set", "deform_scale=0"], "Error: deform_scale=0.0: must be above 0"),
+        (["--set", "w_depth=nan"], "Error: w_depth=nan: must be a finite number"),
+        (["--set", "sdf_reg=0.1,-1"], "Error: sdf_reg=(0.1, -1.0): must be 0 or more"),
     ],
 )
 def test_bad_options_are_one_line(cli, tmp_path, args, error):

@@ -9,7 +9,8 @@ import trimesh
 from mdcore import get
 from mdcore.fit.carving import MARGIN_STEPS, sign_loss, view_signs
 from mdcore.fit.config import fit_config
-from mdcore.fit.fitter import Fitter, make_target
+from mdcore.fit.fitter import Fitter
+from mdcore.fit.targets import make_target
 from mdcore.geometry.mesh import Mesh
 
 CONFIG = fit_config("default", image_size=96)

@@ -12,15 +12,11 @@ import trimesh
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from mdcore import get
+from mdcore.errors import FieldError
 from mdcore.fit.config import fit_config
 from mdcore.fit.dataset import Shard, find_sources, fit_dataset
-from mdcore.fit.fitter import (
-    Fitter,
-    Target,
-    make_target,
-    sdf_edge_regulariser,
-    surface_vertices,
-)
+from mdcore.fit.fitter import Fitter, sdf_edge_regulariser, surface_vertices
+from mdcore.fit.targets import Target, make_target
 from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.mesh_io import save_mesh
 from mdcore.geometry.procedural import make_instance
@@ -314,8 +310,9 @@ def test_sharding_covers_every_shape_exactly_once():
     items = list(range(23))
     shards = [Shard.parse(f"{i}/4").select(items) for i in range(4)]
     assert sorted(sum(shards, [])) == items
-    with pytest.raises(Exception, match="expected i/n"):
+    with pytest.raises(FieldError, match="shard='4/4': expected i/n with 0 <= i < n") as caught:
         Shard.parse("4/4")
+    assert caught.value.field == "shard"
 
 
 def test_sources_named_after_their_relative_paths(tmp_path):
@@ -326,61 +323,21 @@ def test_sources_named_after_their_relative_paths(tmp_path):
     assert source.record == "03001627--abc--models--model_normalized.safetensors"
 
 
-def open_box() -> Mesh:
-    """A box with its top removed: a hole the winding number leaks through."""
-    box = trimesh.creation.box([0.6, 0.6, 0.6])
-    keep = box.face_normals[:, 1] < 0.5
-    return Mesh.from_trimesh(trimesh.Trimesh(box.vertices, box.faces[keep], process=False))
-
-
-@pytest.mark.parametrize("shape", ["chair", "mug", "blob", "open box"])
-def test_banded_inside_test_equals_the_full_winding_number(shape, monkeypatch):
-    from mdcore.fit import fitter as fit_module
-    from mdcore.geometry.procedural import make_instance
-    from mdcore.geometry.surface_points import nearest, winding_numbers
-
-    grid = get("grid", "bcc")(resolution=24)
-    if shape in ("chair", "mug"):
-        mesh = Mesh.from_trimesh(make_instance(shape, get("shape", shape), 0, 1)[0])
-    else:
-        mesh = blob() if shape == "blob" else open_box()
-    target = make_target(mesh, CONFIG, torch.device("cpu"))
-    distance = (
-        grid.tensors().verts - target.points[nearest(grid.tensors().verts, target.points)]
-    ).norm(dim=1)
-    evaluated = []
-    exact = fit_module._winding_inside
-
-    def counting(points, mesh):
-        evaluated.append(points.shape[0])
-        return exact(points, mesh)
-
-    monkeypatch.setattr(fit_module, "_winding_inside", counting)
-    banded = fit_module.inside_vertices(grid, target.mesh, distance)
-    full = winding_numbers(grid.tensors().verts, target.mesh.verts, target.mesh.faces) > 0.5
-    assert torch.equal(banded, full)
-    assert 0 < full.sum() < grid.num_verts
-    if shape != "open box":
-        assert sum(evaluated) < 0.6 * grid.num_verts  # the far field was decided by samples
-
-
 def test_fitting_four_times_longer_is_not_worse():
     # Before the fix (offsets in pass 1, the regulariser's decay tied to the pass length)
     # four times the steps gave a ten times worse chamfer on these chairs (docs/fitting.md).
     # The sign term (w_sign) came later and hides most of that drift, so it is off here: with
     # it off, the settings before the fix give 2.9x (measured at these sizes), the defaults
     # 0.94x; with it on, 1.02x and 1.05x, and no test would see the fix undone.
-    from mdcore.fit.fitter import make_fitter
     from mdcore.geometry.procedural import make_instance
 
-    grid = get("grid", "bcc")(resolution=16)
     chairs = [
         Mesh.from_trimesh(make_instance("chair", get("shape", "chair"), 0, i)[0]) for i in (0, 1)
     ]
     chamfers = {}
     for iters in (160, 640):
         config = fit_config("default", iters=iters, eval_points=8000, image_size=64, w_sign=0.0)
-        fit = make_fitter(grid, config, torch.device("cpu"), renderer="torch")
+        fit = fitter(16, config)
         results = fit.fit([make_target(m, config, torch.device("cpu")) for m in chairs])
         chamfers[iters] = sum(r.chamfer for r in results) / len(results)
     assert chamfers[640] <= 1.1 * chamfers[160], chamfers
@@ -390,17 +347,15 @@ def test_random_init_reaches_the_winding_init_chamfer():
     # From random signs the image and chamfer terms alone left about half the far vertices
     # inside: chamfer 2e-2 against 3e-4 at R=16 (docs/fitting.md). The views' signs
     # (mdcore.fit.carving) reach them.
-    from mdcore.fit.fitter import make_fitter
     from mdcore.geometry.procedural import make_instance
 
-    grid = get("grid", "bcc")(resolution=16)
     chairs = [
         Mesh.from_trimesh(make_instance("chair", get("shape", "chair"), 0, i)[0]) for i in (0, 1)
     ]
     chamfers = {}
     for init in ("winding", "random"):
         config = fit_config("default", init=init, eval_points=8000)
-        fit = make_fitter(grid, config, torch.device("cpu"), renderer="torch")
+        fit = fitter(16, config)
         results = fit.fit([make_target(m, config, torch.device("cpu")) for m in chairs])
         chamfers[init] = sum(r.chamfer for r in results) / len(results)
     assert chamfers["random"] <= 2 * chamfers["winding"], chamfers
@@ -410,15 +365,13 @@ def test_the_normal_term_raises_normal_consistency():
     # pass 2's normal term against the source's normals flattens the bumps that the depth
     # and chamfer terms leave: at R=24 NC 0.814 -> 0.869 for 8% more chamfer (docs/fitting.md)
     from mdcore.eval.surface_quality import surface_quality
-    from mdcore.fit.fitter import make_fitter
     from mdcore.geometry.procedural import make_instance
 
-    grid = get("grid", "bcc")(resolution=24)
     chair = Mesh.from_trimesh(make_instance("chair", get("shape", "chair"), 0, 0)[0])
     scores = {}
     for weight in (0.0, 5.0):
         config = fit_config("default", w_normal=weight, eval_points=8000)
-        fit = make_fitter(grid, config, torch.device("cpu"), renderer="torch")
+        fit = fitter(24, config)
         target = make_target(chair, config, torch.device("cpu"))
         (result,) = fit.fit([target])
         (mesh,) = fit.extract(result.sdf[None], result.deform[None])
@@ -431,25 +384,6 @@ def test_the_normal_term_raises_normal_consistency():
 def test_the_normal_weight_holds_at_r64_and_falls_with_r_squared_below():
     config = fit_config("default", w_normal=4.0)
     assert [config.normal_weight(r) for r in (16, 32, 64, 128)] == [0.25, 1.0, 4.0, 4.0]
-
-
-def test_a_shape_thinner_than_the_lattice_still_fits():
-    # a plate 0.02 thick between the vertex planes z = 0 and z = 1/32 of the R=16 grid: no
-    # vertex is inside it, and without a start inside the fit had no surface at all
-    from mdcore.fit.fitter import initial_sdf
-
-    plate = trimesh.creation.box([0.8, 0.6, 0.02])
-    plate.apply_translation([0.0, 0.0, 0.015])
-    mesh = Mesh.from_trimesh(plate)
-    f = fitter(16)
-    target = make_target(mesh, CONFIG, torch.device("cpu"))
-    start = initial_sdf(f.grid, [target], CONFIG)[0]
-    verts = f.grid.tensors("cpu").verts
-    assert not ((verts[:, 2] > 0.005) & (verts[:, 2] < 0.025)).any()
-    assert (start < 0).any()
-    (result,) = f.fit([target])
-    # within a fifth of a lattice step, squared, of the plate (0.0039 is one step squared)
-    assert result.chamfer < 0.2 * f.grid.spacing**2, result.chamfer / f.grid.spacing**2
 
 
 class _CountOps(TorchDispatchMode):
