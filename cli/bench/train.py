@@ -1,7 +1,7 @@
 """``md bench train``: milliseconds per training step, throughput, memory and FLOP utilisation.
 
 Random grids stand in for a dataset, so any grid size can be timed without fitting. The step
-is the one ``md train`` runs (:class:`mdcore.train.loop.Trainer`): noise, forward, backward,
+is the one ``md train`` runs (:class:`mdcore.train.step.Trainer`): noise, forward, backward,
 clipping, Adam, EMA.
 """
 
@@ -23,7 +23,7 @@ from mdcore.diffusion.denoiser import PRECISIONS
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.errors import MdError
 from mdcore.train.config import TrainConfig
-from mdcore.train.loop import Trainer
+from mdcore.train.step import Trainer
 
 #: dense peak TFLOP/s by a fragment of ``torch.cuda.get_device_name()``, first match wins
 #: (NVIDIA datasheets; SXM parts unless named)

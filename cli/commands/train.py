@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 from tqdm import tqdm
@@ -12,6 +13,10 @@ from tqdm import tqdm
 from md_cli.options import COMPILE_NOTE, component_option, device_option
 from mdcore.diffusion.denoiser import PRECISIONS
 from mdcore.train.config import TrainConfig
+
+if TYPE_CHECKING:
+    from mdcore.train.logs import LogRow
+    from mdcore.train.session import TrainSession
 
 DEFAULTS = TrainConfig()
 
@@ -30,10 +35,52 @@ def _say_where_it_stopped(is_main: bool) -> Iterator[None]:
         raise
 
 
+class _Progress:
+    """What md train prints on the main process: the run it starts or resumes, then a bar
+    over the steps (none for a run already at its step count)."""
+
+    def __init__(self, stack: ExitStack) -> None:
+        self.stack = stack
+        self.bar: tqdm | None = None
+
+    def start(self, session: TrainSession) -> None:
+        config, train_config = session.config, session.train_config
+        steps = train_config.steps
+        verb = f"resuming at step {config.step}" if config.step else "training"
+        click.echo(
+            f"{verb} {config.describe()}: {len(session.data)} records, batch "
+            f"{train_config.batch} over {session.info.world} process(es), {steps} steps on "
+            f"{session.device} -> {session.run}"
+        )
+        if session.done:
+            click.echo(f"{session.run} is already at step {config.step}; pass a larger --steps")
+            return
+        if train_config.compile:
+            click.echo(COMPILE_NOTE)
+        bar = tqdm(
+            total=steps,
+            initial=config.step,
+            unit="step",
+            desc="train",
+            dynamic_ncols=True,
+            mininterval=0.5,
+        )
+        self.bar = self.stack.enter_context(bar)
+
+    def step(self, _done: int) -> None:
+        if self.bar is not None:
+            self.bar.update()
+
+    def log(self, row: LogRow) -> None:
+        self.bar.set_postfix(loss=f"{row.loss:.4f}", samples_s=f"{row.samples_per_s:.1f}")
+
+
 @click.command("train")
 @click.argument("data", type=click.Path(path_type=Path))
 @click.option("--out", "-o", required=True, type=click.Path(path_type=Path), help="Run folder.")
-@component_option("denoiser")
+@component_option(
+    "denoiser", help="a registered denoiser (md plugins lists them), or auto (--resume: the run's)."
+)
 @click.option(
     "--preset",
     help="Denoiser preset (paper, small, compact, tiny). [default: small; --resume: the run's]",
@@ -99,15 +146,20 @@ def command(data, out, denoiser, preset, resume, device, tensorboard, **options)
       md train chair-grids --out chair-run --resume --steps 100000
       torchrun --nproc_per_node=4 -m md_cli train chair-grids --out run --batch 64
     """
+    from mdcore import registry
     from mdcore.train import distributed
     from mdcore.train.data import GridDataset
-    from mdcore.train.loop import open_run
+    from mdcore.train.session import train
 
     options = {key: value for key, value in options.items() if value is not None}
-    info = distributed.from_env()
     dataset = GridDataset.load(data)
-    with distributed.process_group(info, distributed.process_device(info, device)):
-        session = open_run(
+    if not resume:
+        denoiser = registry.pick("denoiser", denoiser, device)
+    elif denoiser == "auto":
+        denoiser = None  # the run's own
+    with _say_where_it_stopped(distributed.from_env().is_main), ExitStack() as stack:
+        progress = _Progress(stack)
+        result = train(
             dataset,
             out,
             denoiser=denoiser,
@@ -116,40 +168,11 @@ def command(data, out, denoiser, preset, resume, device, tensorboard, **options)
             device=device,
             resume=resume,
             tensorboard=tensorboard,
+            on_start=progress.start,
+            on_step=progress.step,
+            on_log=progress.log,
         )
-        config, steps = session.config, session.train_config.steps
-        if info.is_main:
-            verb = f"resuming at step {config.step}" if config.step else "training"
-            click.echo(
-                f"{verb} {config.describe()}: {len(dataset)} records, batch "
-                f"{session.train_config.batch} over {info.world} process(es), {steps} steps "
-                f"on {session.device} -> {out}"
-            )
-            if session.train_config.compile and config.step < steps:
-                click.echo(COMPILE_NOTE)
-        if config.step >= steps:
-            if info.is_main:
-                click.echo(f"{out} is already at step {config.step}; pass a larger --steps")
-            return
-        with (
-            _say_where_it_stopped(info.is_main),
-            tqdm(
-                total=steps,
-                initial=config.step,
-                unit="step",
-                desc="train",
-                dynamic_ncols=True,
-                mininterval=0.5,
-                disable=not info.is_main,
-            ) as bar,
-        ):
-            result = session.train(
-                on_step=lambda _done: bar.update(),
-                on_log=lambda row: bar.set_postfix(
-                    loss=f"{row.loss:.4f}", samples_s=f"{row.samples_per_s:.1f}"
-                ),
-            )
-    if info.is_main:
+    if progress.bar is not None:
         click.echo(
             f"step {result.step}: loss {result.loss:.4g}, {result.seconds:.1f} s of training; "
             f"checkpoint in {out}"

@@ -16,7 +16,7 @@ import dataclasses
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol, Self, runtime_checkable
 
 from mdcore.config import StrictConfig
-from mdcore.errors import MdError
+from mdcore.errors import FieldError, MdError
 
 if TYPE_CHECKING:
     import torch
@@ -30,8 +30,9 @@ PRECISIONS = ("fp32", "bf16")
 
 
 def check_precision(precision: str) -> None:
+    """:raises FieldError: ``precision`` is not one of :data:`PRECISIONS`."""
     if precision not in PRECISIONS:
-        raise MdError(f"precision {precision!r}: use one of {', '.join(PRECISIONS)}")
+        raise FieldError("precision", precision, f"use one of {', '.join(PRECISIONS)}")
 
 
 @dataclasses.dataclass(frozen=True)

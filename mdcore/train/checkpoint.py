@@ -1,7 +1,8 @@
-"""A training run's folder: config, weights, EMA weights and optimiser state, no pickles.
+"""A training run's checkpoints: weights, EMA weights and optimiser state, no pickles.
 
     RUN/config.json              what the run is (denoiser + config, grid, schedule, training
                                  config, md version) and the step of the checkpoint
+                                 (:mod:`mdcore.train.run_config`)
     RUN/model.safetensors        the network's weights
     RUN/ema.safetensors          their exponential moving average (what sampling uses)
     RUN/train_state.safetensors  the optimiser's tensors, per parameter name
@@ -26,14 +27,15 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from mdcore.atomic import atomic_write, atomic_write_text
+from mdcore import components
+from mdcore.atomic import atomic_write
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.errors import MdError
 from mdcore.geometry.tetgrid import TetGrid
 from mdcore.train.ema import EMA
+from mdcore.train.run_config import CONFIG, RunConfig, read_config
 from mdcore.train.strict import first_mismatch
 
-CONFIG = "config.json"
 MODEL = "model.safetensors"
 EMA_WEIGHTS = "ema.safetensors"
 STATE = "train_state.safetensors"
@@ -46,98 +48,15 @@ class CheckpointError(MdError):
     """A run folder that cannot be read or does not fit what it is loaded into."""
 
 
-@dataclasses.dataclass(frozen=True)
-class RunConfig:
-    """``config.json``: everything needed to rebuild the network and continue training.
-
-    :ivar denoiser: registered denoiser name.
-    :ivar preset: the preset the network config came from.
-    :ivar model: the denoiser config (``DenoiserConfig.to_dict``).
-    :ivar grid, resolution: the tet grid the network denoises.
-    :ivar deform_scale: lattice steps an offset of 1 moves a vertex (from the records).
-    :ivar schedule: ``NoiseSchedule.to_dict``.
-    :ivar train: the training config (``TrainConfig.to_dict``).
-    :ivar data: where the records came from: ``{"folder": str, "records": int}``.
-    :ivar version: the md version that wrote the run.
-    :ivar step: optimisation steps in the checkpoint; 0 before the first one.
-    """
-
-    denoiser: str
-    preset: str
-    model: dict[str, Any]
-    grid: str
-    resolution: int
-    deform_scale: float
-    schedule: dict[str, Any]
-    train: dict[str, Any]
-    data: dict[str, Any]
-    version: str
-    step: int = 0
-
-    @property
-    def grid_key(self) -> str:
-        return f"{self.grid}-{self.resolution}"
-
-    def describe(self) -> str:
-        """``unet3d (preset tiny) on bcc-8``, as errors name a run."""
-        return f"{self.denoiser} (preset {self.preset}) on {self.grid_key}"
-
-    def noise_schedule(self) -> NoiseSchedule:
-        return NoiseSchedule.from_dict(self.schedule)
-
-    def at_step(self, step: int) -> RunConfig:
-        return dataclasses.replace(self, step=step)
-
-    def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True) + "\n"
-
-    @classmethod
-    def from_json(cls, text: str, where: Path) -> RunConfig:
-        try:
-            values = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise CheckpointError(f"{where}: not JSON ({exc})") from None
-        if not isinstance(values, dict):
-            raise CheckpointError(f"{where}: not a run config (a JSON object)")
-        fields = {f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING}
-        missing = sorted(fields - values.keys())
-        if missing:
-            raise CheckpointError(
-                f"{where}: not a run config, no {', '.join(missing)} (md train writes it)"
-            )
-        try:
-            return cls(**values)
-        except TypeError as exc:
-            raise CheckpointError(f"{where}: not a run config ({exc})") from None
-
-
-def write_config(run: str | Path, config: RunConfig) -> None:
-    """config.json alone, before the first step, so a run folder always says what it holds."""
-    atomic_write_text(Path(run) / CONFIG, config.to_json())
-
-
-def read_config(run: str | Path) -> RunConfig:
-    path = Path(run) / CONFIG
-    if not Path(run).is_dir():
-        what = "is a file" if Path(run).exists() else "does not exist"
-        raise CheckpointError(
-            f"{run} {what}: give a training run folder (md train DATA --out RUN writes one)"
-        )
-    if not path.is_file():
-        raise CheckpointError(
-            f"{path} is missing: {run} is not a training run folder (md train DATA --out RUN "
-            f"writes one)"
-        )
-    return RunConfig.from_json(path.read_text(encoding="utf-8"), path)
-
-
-def build_model(config: RunConfig, device: torch.device | str = "cpu") -> tuple[TetGrid, nn.Module]:
-    """The run's grid and a freshly initialised network for it, both through the registry."""
-    from mdcore import registry
-
-    grid = registry.get("grid", config.grid)(resolution=config.resolution)
-    factory = registry.get("denoiser", config.denoiser)
-    model = factory(grid, factory.config_class.from_dict(config.model))
+def build_model(
+    run: str | Path, config: RunConfig, device: torch.device | str = "cpu"
+) -> tuple[TetGrid, nn.Module]:
+    """The grid and denoiser that ``run``'s config.json names, the network freshly
+    initialised (from the global generator) and on ``device``."""
+    where = Path(run) / CONFIG
+    grid = components.named("grid", config.grid, where=where)(resolution=config.resolution)
+    factory = components.named("denoiser", config.denoiser, where=where)
+    model = factory(grid, factory.config_class.from_dict(config.model, where))
     return grid, model.to(device)
 
 
@@ -221,7 +140,7 @@ def _require(path: Path) -> Path:
     if not path.is_file():
         raise CheckpointError(
             f"{path} is missing: {path.parent} holds no complete checkpoint (train it, or "
-            f"resume it with md train DATA --out {path.parent} --resume)"
+            f"resume its training)"
         )
     return path
 
@@ -241,7 +160,7 @@ def _check_step(path: Path, step: int, expected: int) -> None:
     if step != expected:
         raise CheckpointError(
             f"{path} is from step {step} but {path.parent / CONFIG} says step {expected}: the "
-            f"run was interrupted while writing a checkpoint; train a new run (another --out)"
+            f"run was interrupted while writing a checkpoint; train a new run in another folder"
         )
 
 
@@ -350,11 +269,11 @@ class Checkpoint:
 def load_checkpoint(
     run: str | Path, device: torch.device | str = "cpu", *, ema: bool = True
 ) -> Checkpoint:
-    """The run's network (through the registry) with its EMA weights, or the raw weights
-    with ``ema=False``; strict about files, names and shapes."""
+    """The network ``run``'s config.json names (:func:`build_model`) with its EMA weights,
+    or the raw weights with ``ema=False``; strict about files, names and shapes."""
     config = read_config(run)
     if config.step == 0:
         raise CheckpointError(f"{run} has no checkpoint yet (its run stopped before one)")
-    grid, model = build_model(config, device)
+    grid, model = build_model(run, config, device)
     load_weights(run, model, config, EMA_WEIGHTS if ema else MODEL)
     return Checkpoint(config, grid, model.eval())

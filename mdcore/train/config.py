@@ -4,19 +4,20 @@ reads the defaults without importing torch."""
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
-from typing import Any
+from typing import ClassVar
 
+from mdcore.config import StrictConfig
 from mdcore.diffusion.denoiser import check_precision
-from mdcore.errors import MdError, reject_unknown
+from mdcore.errors import FieldError
 
 #: the EMA's long-run decay unless a run sets another
 DEFAULT_DECAY = 0.9999
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """How to train; stored in the run's config.json.
+class TrainConfig(StrictConfig):
+    """How to train; stored in the run's config.json. A value out of range is a
+    :class:`~mdcore.errors.FieldError` naming the field.
 
     :ivar steps: optimisation steps of the whole run (a resumed run continues to it).
     :ivar batch: global batch, over all processes of a torchrun launch.
@@ -36,6 +37,8 @@ class TrainConfig:
         one uniform vector in [-0.005, 0.005]^3 per sample; 0.005 is that.
     """
 
+    KIND: ClassVar[str] = "training config"
+
     steps: int = 200_000
     batch: int = 16
     lr: float = 2e-4
@@ -53,22 +56,14 @@ class TrainConfig:
         at_least = {"steps": 1, "batch": 1, "warmup": 0, "checkpoint_every": 1, "log_every": 1}
         for name, low in at_least.items():
             if getattr(self, name) < low:
-                raise MdError(f"{name} must be at least {low}, got {getattr(self, name)}")
+                raise FieldError(name, getattr(self, name), f"must be at least {low}")
         if self.seed < 0:
-            raise MdError(f"seed must be 0 or more, got {self.seed}")
-        if not self.lr > 0 or not self.grad_clip > 0 or not self.shift >= 0:
-            raise MdError(
-                f"lr and grad_clip must be positive and shift 0 or more; got lr={self.lr}, "
-                f"grad_clip={self.grad_clip}, shift={self.shift}"
-            )
+            raise FieldError("seed", self.seed, "must be 0 or more")
+        for name in ("lr", "grad_clip"):
+            if not getattr(self, name) > 0:
+                raise FieldError(name, getattr(self, name), "must be positive")
+        if not self.shift >= 0:
+            raise FieldError("shift", self.shift, "must be 0 or more")
         if not 0 <= self.ema_decay < 1:
-            raise MdError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+            raise FieldError("ema_decay", self.ema_decay, "must be in [0, 1)")
         check_precision(self.precision)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: Mapping[str, Any]) -> TrainConfig:
-        reject_unknown(values, {f.name for f in dataclasses.fields(cls)}, "training option(s)")
-        return cls(**values)

@@ -68,7 +68,7 @@ class GridDataset:
                 raise MdError(
                     f"records in {folder} mix deform scales: {first_name} has "
                     f"{first.deform_scale} but {name} has {record.deform_scale}; refit them "
-                    f"with one --preset"
+                    f"with one fit preset"
                 )
         x = torch.stack([torch.cat([r.sdf[:, None], r.deform], dim=1) for _, r in records])
         return cls(
@@ -85,7 +85,7 @@ class GridDataset:
         if self.grid_key != grid.key:
             raise MdError(
                 f"records in {self.folder} are {self.grid_key} but {what} is {grid.key}; train "
-                f"a new run on this data (another --out) or use data fitted on {grid.key}"
+                f"a new run on this data in another folder, or use data fitted on {grid.key}"
             )
         if self.x.shape[1] != grid.num_verts:
             raise MdError(
@@ -97,7 +97,7 @@ class GridDataset:
 def _fitted_records(folder: Path) -> list[tuple[str, GridRecord]]:
     """(record file name, record) of every ok manifest entry, sorted by source."""
     if not folder.is_dir():
-        raise MdError(f"{folder}: no such dataset folder; run md fit MESHES --out {folder} first")
+        raise MdError(f"{folder}: no such dataset folder; fit meshes into it first (md fit)")
     latest = Manifest(folder).latest()
     fitted = sorted(
         (source, entry["record"])

@@ -17,7 +17,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from mdcore.errors import MdError
+from mdcore.errors import FieldError
 
 
 @dataclass(frozen=True)
@@ -45,9 +45,10 @@ class DistInfo:
     def local_batch(self, batch: int) -> int:
         """This process's share of a global batch of ``batch`` samples."""
         if batch % self.world:
-            raise MdError(
-                f"--batch {batch} does not split over {self.world} processes; use a multiple "
-                f"of {self.world}"
+            raise FieldError(
+                "batch",
+                batch,
+                f"does not split over {self.world} processes; use a multiple of {self.world}",
             )
         return batch // self.world
 

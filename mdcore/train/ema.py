@@ -45,10 +45,6 @@ class EMA:
         torch._foreach_lerp_([self.weights[n] for n in names], [current[n] for n in names], weight)
         self.num_updates += 1
 
-    def copy_to(self, model: nn.Module) -> None:
-        """Load the averages into ``model`` (its other state is left as it is)."""
-        model.load_state_dict(self.weights, strict=False)
-
     def state_dict(self) -> dict[str, Any]:
         """``{"num_updates": int, "weights": {name: tensor}}``."""
         return {"num_updates": self.num_updates, "weights": dict(self.weights)}

@@ -106,7 +106,8 @@ def summary_writer_class() -> type:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError:
         raise MdError(
-            "--tensorboard needs the tensorboard package: pip install meshdiffusion[tensorboard]"
+            "TensorBoard logging needs the tensorboard package: pip install "
+            "meshdiffusion[tensorboard]"
         ) from None
     return SummaryWriter
 

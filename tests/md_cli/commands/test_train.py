@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 
@@ -10,6 +11,7 @@ from click.testing import CliRunner
 
 from md_cli.main import build_cli
 from mdcore.train.logs import read_metrics
+from mdcore.train.run_config import read_config
 from tests.mdcore.train.helpers import one_torch_thread, write_dataset
 
 TINY = ["--denoiser", "unet3d", "--preset", "tiny", "--batch", "2", "--device", "cpu"]
@@ -89,7 +91,7 @@ def error_line(result) -> str:
 def test_bad_input_is_one_error_line(cli, data, tmp_path):
     missing = tmp_path / "nothing"
     assert error_line(invoke(cli, missing, "--out", tmp_path / "r", *TINY)) == (
-        f"Error: {missing}: no such dataset folder; run md fit MESHES --out {missing} first"
+        f"Error: {missing}: no such dataset folder; fit meshes into it first (md fit)"
     )
     empty = write_dataset(tmp_path / "empty", count=0, failed=1)
     assert error_line(invoke(cli, empty, "--out", tmp_path / "r", *TINY)) == (
@@ -100,15 +102,24 @@ def test_bad_input_is_one_error_line(cli, data, tmp_path):
     line = error_line(invoke(cli, data, "--out", run, "--denoiser", "gnn", "--steps", "1"))
     assert line == (
         f"Error: {run} holds unet3d (preset tiny) on bcc-8 but gnn (preset tiny) was asked "
-        f"for; pass another --out"
+        f"for; give another run folder"
     )
     line = error_line(invoke(cli, data, "--out", tmp_path / "new", "--resume"))
-    assert line.startswith(f"Error: --resume: {tmp_path / 'new'} holds no run")
+    assert line == (
+        f"Error: --resume: {tmp_path / 'new'} holds no run (no config.json); start a new one"
+    )
+    line = error_line(invoke(cli, data, "--out", run, *TINY, "--steps", "1"))
+    assert line == (
+        f"Error: {run} already holds unet3d (preset tiny) on bcc-8 at step 1; resume it, or "
+        f"give another run folder"
+    )
+    line = error_line(invoke(cli, data, "--out", tmp_path / "other", "--denoiser", "nope"))
+    assert line.startswith("Error: unknown denoiser 'nope'; known: gnn, ")
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "notes.txt").write_text("mine")
     line = error_line(invoke(cli, data, "--out", tmp_path / "junk", *TINY))
-    assert (
-        line == f"Error: {tmp_path / 'junk'} exists and is not a training run; pass another --out"
+    assert line == (
+        f"Error: {tmp_path / 'junk'} exists and is not a training run; give another run folder"
     )
 
 
@@ -127,3 +138,26 @@ def test_compile_is_announced_and_the_network_goes_through_it(cli, data, tmp_pat
     assert len(wrapped) == 1 and isinstance(wrapped[0], torch.nn.Module)
     plain = invoke(cli, data, "--out", tmp_path / "plain", *TINY, "--steps", "2")
     assert "torch.compile" not in plain.output
+
+
+def test_ctrl_c_ends_the_step_writes_a_checkpoint_and_says_how_to_go_on(
+    cli, data, tmp_path, monkeypatch
+):
+    from mdcore.train.step import Trainer
+
+    real_step = Trainer.step
+
+    def step_interrupted_at_1(self, x0, step):
+        if step == 1:  # the second step: Ctrl-C lands before its update
+            signal.raise_signal(signal.SIGINT)
+        return real_step(self, x0, step)
+
+    monkeypatch.setattr(Trainer, "step", step_interrupted_at_1)
+    run = tmp_path / "run"
+    result = invoke(cli, data, "--out", run, *TINY, "--steps", "4")
+    assert result.exit_code == 130, result.output
+    assert result.output.splitlines()[-2:] == [
+        "md train: stopped after step 2, checkpoint written; --resume continues the run",
+        "md: interrupted",
+    ]
+    assert read_config(run).step == 2

@@ -7,6 +7,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import torch
+from safetensors.torch import load_file
 
 import mdcore
 from mdcore.records.manifest import Manifest
@@ -46,3 +47,24 @@ def one_torch_thread() -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def tiny_unet(resolution: int = 8):
+    """The bcc grid of ``resolution`` and a tiny U-Net for it, initialised from seed 0."""
+    grid = mdcore.get("grid", "bcc")(resolution=resolution)
+    factory = mdcore.get("denoiser", "unet3d")
+    torch.manual_seed(0)
+    return grid, factory(grid, factory.config_class.preset("tiny"))
+
+
+def tensors(path: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(path))
+
+
+def assert_same_files(a: Path, b: Path, names=("model", "ema", "train_state")) -> None:
+    """The checkpoints of runs ``a`` and ``b`` hold bit-identical tensors."""
+    for name in names:
+        first, second = tensors(a / f"{name}.safetensors"), tensors(b / f"{name}.safetensors")
+        assert first.keys() == second.keys()
+        for key in first:
+            assert torch.equal(first[key], second[key]), f"{name}: {key}"

@@ -9,9 +9,10 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from mdcore.errors import MdError
-from mdcore.train.checkpoint import CheckpointError, load_checkpoint, read_config
+from mdcore.train.checkpoint import CheckpointError, load_checkpoint
 from mdcore.train.data import GridDataset
-from mdcore.train.loop import train
+from mdcore.train.run_config import read_config
+from mdcore.train.session import train
 from tests.mdcore.train.helpers import write_dataset
 
 TINY = {"steps": 4, "batch": 2, "warmup": 1, "checkpoint_every": 2, "log_every": 1}
@@ -107,19 +108,20 @@ def test_a_missing_file_is_named(run, tmp_path):
         load_checkpoint(tmp_path)
 
 
-def test_a_run_path_that_is_no_run_folder_says_what_it_is(run, tmp_path):
+def test_a_run_path_that_is_no_run_folder_says_what_it_is(tmp_path):
     (tmp_path / "model.onnx").write_bytes(b"")
-    with pytest.raises(CheckpointError, match=r"model.onnx is a file: give a training run"):
+    with pytest.raises(MdError, match=r"model.onnx is a file: give a training run folder \(md "):
         load_checkpoint(tmp_path / "model.onnx")
-    with pytest.raises(CheckpointError, match=r"gone does not exist: give a training run"):
+    with pytest.raises(MdError, match=r"gone does not exist: give a training run"):
         load_checkpoint(tmp_path / "gone")
-    emptied = copy_run(run, tmp_path / "emptied")
-    (emptied / "config.json").write_text("{}")
-    with pytest.raises(CheckpointError, match=r"not a run config, no data, deform_scale, "):
-        load_checkpoint(emptied)
-    (emptied / "config.json").write_text("[1]")
-    with pytest.raises(CheckpointError, match=r"not a run config \(a JSON object\)"):
-        load_checkpoint(emptied)
+
+
+def test_a_run_that_stopped_before_its_first_checkpoint_has_none(run, tmp_path):
+    young = copy_run(run, tmp_path / "young")
+    config = json.loads((young / "config.json").read_text())
+    (young / "config.json").write_text(json.dumps({**config, "step": 0}))
+    with pytest.raises(CheckpointError, match=r"young has no checkpoint yet"):
+        load_checkpoint(young)
 
 
 def test_files_of_different_steps_are_refused(run, tmp_path):

@@ -33,7 +33,9 @@ def test_reads_the_latest_ok_records_as_sdf_and_offsets(tmp_path):
 
 
 def test_a_folder_without_fitted_records_says_to_run_fit(tmp_path):
-    with pytest.raises(MdError, match="no such dataset folder; run md fit"):
+    with pytest.raises(
+        MdError, match=r"missing: no such dataset folder; fit meshes into it first \(md fit\)"
+    ):
         GridDataset.load(tmp_path / "missing")
     write_dataset(tmp_path, count=0, failed=2)
     with pytest.raises(MdError) as error:
@@ -68,7 +70,7 @@ def test_records_of_two_deform_scales_are_refused_naming_both(tmp_path):
     with pytest.raises(
         MdError,
         match=r"mix deform scales: shape0.safetensors has 1.0 but "
-        r"shape1.safetensors has 2.0; refit them with one --preset",
+        r"shape1.safetensors has 2.0; refit them with one fit preset",
     ):
         GridDataset.load(tmp_path)
 

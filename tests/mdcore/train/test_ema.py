@@ -28,7 +28,7 @@ def test_decay_warms_up_then_holds():
     assert EMA(layer).current_decay() == pytest.approx(0.1)  # 1/10 at the first update
 
 
-def test_state_round_trips_and_copies_into_a_model():
+def test_state_round_trips():
     source = nn.Linear(3, 2)
     ema = EMA(source)
     with torch.no_grad():
@@ -37,10 +37,10 @@ def test_state_round_trips_and_copies_into_a_model():
     restored = EMA(nn.Linear(3, 2))
     restored.load_state_dict(ema.state_dict())
     assert restored.num_updates == 1
-    target = nn.Linear(3, 2)
-    restored.copy_to(target)
-    assert torch.equal(target.weight, ema.weights["weight"])
-    assert not torch.equal(target.weight, source.weight)
+    assert restored.weights.keys() == ema.weights.keys()
+    for name, value in ema.weights.items():
+        assert torch.equal(restored.weights[name], value), name
+    assert not torch.equal(restored.weights["weight"], source.weight)
 
 
 class Counted(nn.Linear):
@@ -51,19 +51,18 @@ class Counted(nn.Linear):
         self.register_buffer("seen", torch.zeros((), dtype=torch.int64))
 
 
-def test_copying_leaves_the_integer_state_alone():
-    source, target = Counted(), Counted()
+def test_integer_state_is_not_averaged():
+    source = Counted()
     with torch.no_grad():
         source.bias.fill_(0.0)
     ema = EMA(source)
     assert set(ema.weights) == {"weight", "bias"}
     with torch.no_grad():
         source.bias.fill_(2.0)
-        target.seen.fill_(7)
+        source.seen.fill_(7)
     ema.update(source)
-    ema.copy_to(target)
-    assert target.bias.item() == pytest.approx(0.9 * 2.0)  # decay 1/10 at the first update
-    assert target.seen.item() == 7
+    assert ema.weights["bias"].item() == pytest.approx(0.9 * 2.0)  # decay 1/10 at the first
+    assert set(ema.state_dict()["weights"]) == {"weight", "bias"}
 
 
 @pytest.mark.parametrize("decay", [-0.1, 1.0, 1.5])

@@ -1,0 +1,85 @@
+"""The optimisation step: what the loss sees, the draws of a step, the learning rate."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from mdcore.diffusion.schedule import NoiseSchedule
+from mdcore.train.config import TrainConfig
+from mdcore.train.distributed import DistInfo
+from mdcore.train.step import Trainer, shift_offsets, step_draws
+from tests.mdcore.train.helpers import tiny_unet
+
+
+def test_the_loss_ignores_lattice_cells_that_are_not_grid_sites(data):
+    # The U-Net computes a value for every lattice cell, grid site or not. Writing noise into
+    # its output volume at the non-site cells (a forward hook on the last layer) must leave
+    # the training loss bit-identical, while the same noise at the sites must change it: so
+    # only grid vertices, read back from their sites, reach the loss.
+    grid, model = tiny_unet()
+    torch.nn.init.normal_(model.out[-1].weight, std=0.1)  # a fresh net predicts eps = 0
+    trainer = Trainer(model, NoiseSchedule(), TrainConfig(batch=4), torch.device("cpu"))
+    sites = model.mask  # [1, 1, R, R, R], 1 at grid sites
+    noise = torch.randn(4, 4, *sites.shape[2:], generator=torch.Generator().manual_seed(1))
+
+    def loss_with(where):
+        handle = model.out.register_forward_hook(lambda _m, _i, out: out + 5 * noise * where)
+        try:
+            with torch.no_grad():
+                return trainer.loss(data.x, step=7)
+        finally:
+            handle.remove()
+
+    with torch.no_grad():
+        clean = trainer.loss(data.x, step=7)
+    assert torch.equal(loss_with(1 - sites), clean)
+    assert not torch.isclose(loss_with(sites), clean)
+
+
+def test_the_loss_is_the_mean_squared_error_over_vertices_and_channels(data):
+    grid, model = tiny_unet()
+    torch.nn.init.normal_(model.out[-1].weight, std=0.1)
+    schedule = NoiseSchedule()
+    trainer = Trainer(model, schedule, TrainConfig(batch=4, shift=0.0), torch.device("cpu"))
+    t, noise, _ = trainer.draws(3, grid.num_verts)
+    a = torch.tensor(schedule.alphas_cumprod, dtype=torch.float64)[t][:, None, None]
+    x_t = (a.sqrt() * data.x.double() + (1 - a).sqrt() * noise.double()).float()
+    with torch.no_grad():
+        predicted = model(x_t, t)
+        expected = sum(
+            (predicted[b, v, c].item() - noise[b, v, c].item()) ** 2
+            for b in range(4)
+            for v in range(grid.num_verts)
+            for c in range(4)
+        ) / (4 * grid.num_verts * 4)
+        assert trainer.loss(data.x, 3).item() == pytest.approx(expected, rel=1e-5)
+
+
+def test_the_shift_moves_every_offset_of_a_sample_alike_and_not_the_sdf(data):
+    shift = torch.tensor([[0.1, -0.2, 0.3], [0.0, 0.0, -0.05]])
+    moved = shift_offsets(data.x[:2], shift)
+    assert torch.equal(moved[..., 0], data.x[:2, :, 0])
+    assert torch.allclose(moved[..., 1:] - data.x[:2, :, 1:], shift[:, None, :].expand(2, 126, 3))
+
+
+def test_the_draws_are_the_global_batch_cut_by_rank():
+    config = TrainConfig(batch=4, seed=5)
+    generator = torch.Generator()
+    whole = step_draws(config, 1000, 2, 126, generator, DistInfo())
+    for rank in (0, 1):
+        part = step_draws(config, 1000, 2, 126, generator, DistInfo(rank=rank, world=2))
+        for mine, everyone in zip(part, whole, strict=True):
+            assert torch.equal(mine, everyone[rank::2])
+    t, noise, shift = whole
+    assert t.shape == (4,) and noise.shape == (4, 126, 4) and shift.abs().max() <= 0.005
+    assert not torch.equal(step_draws(config, 1000, 3, 126, generator, DistInfo())[1], noise)
+
+
+def test_the_learning_rate_warms_up_linearly():
+    trainer = Trainer(
+        tiny_unet()[1], NoiseSchedule(), TrainConfig(lr=1e-3, warmup=4), torch.device("cpu")
+    )
+    assert [trainer.lr_at(s) for s in range(6)] == pytest.approx(
+        [2.5e-4, 5e-4, 7.5e-4, 1e-3, 1e-3, 1e-3]
+    )
