@@ -6,8 +6,9 @@ from pathlib import Path
 
 import click
 
-from mdcore.diffusion.generation import MAX_SEED
+from mdcore.diffusion.config import MAX_SEED, SampleConfig
 from mdcore.errors import MdError
+from mdcore.geometry.cleanup import CleanupConfig
 
 
 class ManyValues(click.Option):
@@ -82,13 +83,8 @@ device_option = click.option(
 def component_option(kind: str, flag: str | None = None, **kwargs):
     """``--<kind>`` naming a registered component; ``auto`` lets the registry pick for the
     device (``mdcore.registry.pick``)."""
-    return click.option(
-        flag or f"--{kind}",
-        default="auto",
-        show_default=True,
-        help=f"a registered {kind} (md plugins lists them), or auto.",
-        **kwargs,
-    )
+    kwargs.setdefault("help", f"a registered {kind} (md plugins lists them), or auto.")
+    return click.option(flag or f"--{kind}", default="auto", show_default=True, **kwargs)
 
 
 def _to_fit_settings(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -> dict:
@@ -116,21 +112,65 @@ mesh_format_option = click.option(
     show_default=True,
 )
 precision_option = click.option("--precision", type=click.Choice(["fp32", "bf16"]), default="fp32")
-cleanup_option = click.option(
-    "--cleanup/--raw",
-    default=True,
-    show_default=True,
-    help="Remove small parts and Laplacian-smooth (lambda 0.25, 5 steps).",
-)
+
+#: every sampling default, as SampleConfig holds it
+SAMPLING = SampleConfig()
 
 
-def refine_option(what: str = "the offsets"):
-    """``--refine/--no-refine``: regenerate ``what`` with the rounded SDFs held fixed."""
-    return click.option(
-        "--refine/--no-refine",
-        default=True,
-        show_default=True,
-        help=f"Regenerate {what} with the rounded SDFs held fixed.",
+def sampling_options(refine_what: str = "the offsets"):
+    """``--sampler --steps --eta --batch --refine/--no-refine --cleanup/--raw``, with
+    :class:`SampleConfig`'s defaults; the verb receives them under those names, for
+    :func:`sample_config`."""
+    options = [
+        component_option("sampler"),
+        click.option(
+            "--steps",
+            default=SAMPLING.steps,
+            show_default=True,
+            type=int,
+            help="Sampler steps of each pass (refinement runs a second pass).",
+        ),
+        click.option("--eta", type=click.FloatRange(0, 1), help="DDIM noise (0: deterministic)."),
+        click.option(
+            "--batch",
+            default=SAMPLING.batch,
+            show_default=True,
+            type=int,
+            help="Samples per network call (a sample does not depend on it).",
+        ),
+        click.option(
+            "--refine/--no-refine",
+            default=SAMPLING.refine,
+            show_default=True,
+            help=f"Regenerate {refine_what} with the rounded SDFs held fixed.",
+        ),
+        click.option(
+            "--cleanup/--raw",
+            default=SAMPLING.cleanup is not None,
+            show_default=True,
+            help="Remove small parts and Laplacian-smooth (lambda 0.25, 5 steps).",
+        ),
+    ]
+
+    def decorate(command):
+        for option in reversed(options):
+            command = option(command)
+        return command
+
+    return decorate
+
+
+def sample_config(
+    *, sampler: str, steps: int, eta: float | None, batch: int, refine: bool, cleanup: bool
+) -> SampleConfig:
+    """The SampleConfig of :func:`sampling_options`' values."""
+    return SampleConfig(
+        sampler=sampler,
+        steps=steps,
+        options={} if eta is None else {"eta": eta},
+        refine=refine,
+        cleanup=CleanupConfig() if cleanup else None,
+        batch=batch,
     )
 
 
@@ -154,3 +194,19 @@ def run_or_bundled(run: Path | None, ema: bool) -> Path:
     from md_models import bundled_run
 
     return bundled_run()
+
+
+#: ``--out/-o FOLDER`` of a verb that writes a folder of results
+out_folder_option = click.option(
+    "--out", "-o", required=True, type=click.Path(path_type=Path), help="Output folder."
+)
+
+
+def generating_options(command):
+    """``--device --precision --format --ema/--no-ema --overwrite``: what every verb that
+    generates shapes from a run takes (md sample, complete, interpolate)."""
+    for option in reversed(
+        (device_option, precision_option, mesh_format_option, ema_option, overwrite_option)
+    ):
+        command = option(command)
+    return command

@@ -7,20 +7,22 @@ shapes. ``python -m md_exporters.runtime model.onnx --n 4 --out DIR`` is its com
 
 Embedding it::
 
-    from md_exporters.runtime import OnnxModel
+    from md_exporters.runtime import OnnxModel, write_meshes
+    from mdcore.diffusion.config import SampleConfig
 
-    model = OnnxModel.load("model.onnx", threads=4)
-    meshes = model.sample(4, sampler="ddim", steps=50, seed=0)  # list of mdcore Mesh
-    model.write(meshes, "out")  # out/sample_0000.obj ...
+    pipeline = OnnxModel.load("model.onnx", threads=4).pipeline(SampleConfig(steps=50))
+    samples = list(pipeline.generate(range(4)))  # sample i from seed i; .mesh, .x (numpy)
+    write_meshes(samples, "out")  # out/sample_0000.obj ...
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,12 +30,11 @@ from typing import Any
 import numpy as np
 
 from mdcore import registry as mdcore_registry
-from mdcore.diffusion.generation import MAX_SEED, grids_to_meshes, sample_grids, seeded_noise
+from mdcore.diffusion.config import MAX_SEED, SampleConfig
+from mdcore.diffusion.pipeline import Pipeline, Sample
 from mdcore.diffusion.schedule import NoiseSchedule
-from mdcore.errors import MdError
-from mdcore.geometry.cleanup import CleanupConfig
-from mdcore.geometry.marching_tets_numpy import extract_numpy
-from mdcore.geometry.mesh import Mesh
+from mdcore.errors import FieldError, MdError
+from mdcore.geometry.marching_tets_numpy import NumpyMarchingTets
 from mdcore.geometry.tetgrid import TetGrid
 from mdcore.records.manifest import sha256_of
 
@@ -93,8 +94,10 @@ def read_model_json(onnx_path: Path) -> dict[str, Any]:
 
 @dataclass(eq=False)
 class OnnxModel:
-    """An exported denoiser with its grid and schedule, ready to sample."""
+    """An exported denoiser with its grid and schedule; it is a generation pipeline's
+    predictor (:class:`mdcore.diffusion.pipeline.Predictor`), numpy in and out."""
 
+    path: Path
     session: Any
     meta: dict[str, Any]
     grid: TetGrid
@@ -125,9 +128,10 @@ class OnnxModel:
                 f"{path}: onnxruntime cannot load it ({' '.join(str(exc).split())[:200]}); "
                 "re-export it with md export"
             ) from None
-        return cls(session, meta, grid, NoiseSchedule.from_dict(meta["schedule"]), registry)
+        schedule = NoiseSchedule.from_dict(meta["schedule"], path.with_suffix(".json"))
+        return cls(path, session, meta, grid, schedule, registry)
 
-    def predict_eps(self, x: np.ndarray, t: np.ndarray) -> np.ndarray:
+    def __call__(self, x: np.ndarray, t: np.ndarray) -> np.ndarray:
         """The denoiser: x [B, V, 4] float32, t [B] int64 -> eps [B, V, 4] float32."""
         x, t = np.asarray(x), np.asarray(t)
         expected = (self.grid.num_verts, 4)
@@ -139,65 +143,39 @@ class OnnxModel:
         x = np.ascontiguousarray(x, dtype=np.float32)
         return self.session.run(["eps"], {"x": x, "t": t.astype(np.int64)})[0]
 
-    def sample_states(
-        self,
-        n: int,
-        *,
-        sampler: str = "ddim",
-        steps: int = 50,
-        seed: int = 0,
-        batch: int = 4,
-        refine: bool = True,
-        options: dict[str, Any] | None = None,
-        progress: Callable[[], Any] | None = None,
-    ) -> np.ndarray:
-        """Grid states [n, V, 4] (SDFs ±1); sample i starts from and draws from seed
-        ``seed + i``, whatever its batch, as in ``md sample``. ``progress`` is called after
-        every denoiser step."""
-        if n < 1 or steps < 1 or batch < 1:
-            raise InputError(f"n, steps and batch must be at least 1; got {n}, {steps}, {batch}")
-        step_fn = self.registry.get("sampler", sampler)(self.schedule, **(options or {}))
-        step_fn.set_timesteps(steps)
-        states = []
-        for start in range(0, n, batch):
-            seeds = [seed + i for i in range(start, min(n, start + batch))]
-            x_T, x_R, streams = seeded_noise(seeds, self.grid.num_verts)
-            states.append(
-                sample_grids(
-                    self.predict_eps,
-                    step_fn,
-                    x_T,
-                    refine_noise=x_R if refine else None,
-                    generator=streams,
-                    progress=progress,
-                )
-            )
-        return np.concatenate(states)
+    def asarray(self, values: np.ndarray) -> np.ndarray:
+        return values
 
-    def to_meshes(self, states: np.ndarray, *, cleanup: bool = True) -> list[Mesh]:
-        return grids_to_meshes(
+    def numpy(self, values: np.ndarray) -> np.ndarray:
+        return np.asarray(values)
+
+    def pipeline(self, config: SampleConfig | None = None) -> Pipeline:
+        """The generation pipeline of this export: the sampler ``config`` names (``auto``:
+        the registered samplers' first choice) and marching tets in numpy, on the CPU."""
+        config = config or SampleConfig()
+        name = self.registry.pick("sampler", config.sampler, "cpu")
+        return Pipeline.create(
+            self,
             self.grid,
-            states,
-            extract_numpy,
+            self.schedule,
+            sampler=(name, self.registry.get("sampler", name)),
+            extractor=NumpyMarchingTets(),
             deform_scale=float(self.meta["deform_scale"]),
-            cleanup=CleanupConfig() if cleanup else None,
+            config=config,
+            about={"run": str(self.path), "step": self.meta["step"]},
         )
 
-    def sample(self, n: int, *, cleanup: bool = True, **kwargs: Any) -> list[Mesh]:
-        """``n`` meshes (numpy arrays); see :meth:`sample_states` for the options."""
-        return self.to_meshes(self.sample_states(n, **kwargs), cleanup=cleanup)
 
-    @staticmethod
-    def write(meshes: Sequence[Mesh], out: str | Path, fmt: str = "obj") -> list[Path]:
-        """Write the non-empty meshes as ``out/sample_XXXX.<fmt>``."""
-        from mdcore.geometry.mesh_io import save_mesh
+def write_meshes(samples: Iterable[Sample], out: str | Path, fmt: str = "obj") -> list[Path]:
+    """Write each sample's mesh, unless empty, as ``out/sample_XXXX.<fmt>`` (its index)."""
+    from mdcore.geometry.mesh_io import save_mesh
 
-        check_out(out)
-        return [
-            save_mesh(mesh, Path(out) / f"sample_{i:04d}.{fmt}")
-            for i, mesh in enumerate(meshes)
-            if not mesh.is_empty
-        ]
+    check_out(out)
+    return [
+        save_mesh(s.mesh, Path(out) / f"sample_{s.index:04d}.{fmt}")
+        for s in samples
+        if not s.mesh.is_empty
+    ]
 
 
 def check_out(out: str | Path) -> None:
@@ -221,6 +199,7 @@ def _positive(text: str) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    defaults = SampleConfig()
     parser = argparse.ArgumentParser(
         prog="python -m md_exporters.runtime",
         description="Sample meshes from an exported md denoiser (numpy + onnxruntime, no torch).",
@@ -229,13 +208,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("model", type=Path, help="model.onnx (model.json beside it)")
     parser.add_argument("--n", type=_positive, default=4, help="meshes to sample (default: 4)")
     parser.add_argument("--out", "-o", type=Path, required=True, help="output folder")
-    parser.add_argument("--sampler", default="ddim", help="ddim (default), ddpm or euler-maruyama")
-    parser.add_argument("--steps", type=_positive, default=50, help="sampler steps (default: 50)")
+    parser.add_argument(
+        "--sampler",
+        default=defaults.sampler,
+        help="a registered sampler: ddim, ddpm, euler-maruyama (default: auto, the first choice)",
+    )
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=defaults.steps,
+        help=f"sampler steps (default: {defaults.steps})",
+    )
     parser.add_argument(
         "--seed", type=_seed, default=0, help="sample i starts from seed SEED + i (default: 0)"
     )
     parser.add_argument(
-        "--batch", type=_positive, default=4, help="samples per network call (default: 4)"
+        "--batch",
+        type=_positive,
+        default=defaults.batch,
+        help=f"samples per network call (default: {defaults.batch})",
     )
     parser.add_argument(
         "--threads",
@@ -256,7 +247,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from tqdm import tqdm  # the command line's bar: an app calling OnnxModel needs no tqdm
 
-    passes = 1 if args.no_refine else 2
     try:
         began = time.perf_counter()
         check_out(args.out)  # before the sampling, whose work a bad --out would waste
@@ -265,25 +255,29 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"--out {args.out} already holds sample_* meshes; give another --out, or "
                 "--overwrite to write over them"
             )
-        model = OnnxModel.load(args.model, threads=args.threads)
-        model.registry.get("sampler", args.sampler)  # an unknown name fails before the bar
-        total = -(-args.n // args.batch) * args.steps * passes
-        with tqdm(total=total, desc="sample", unit="step") as bar:
-            meshes = model.sample(
-                args.n,
-                sampler=args.sampler,
-                steps=args.steps,
-                seed=args.seed,
-                batch=args.batch,
-                refine=not args.no_refine,
-                cleanup=not args.raw,
-                progress=bar.update,
+        config = dataclasses.replace(
+            defaults,
+            sampler=args.sampler,
+            steps=args.steps,
+            batch=args.batch,
+            refine=not args.no_refine,
+            cleanup=defaults.cleanup if not args.raw else None,
+        )
+        pipeline = OnnxModel.load(args.model, threads=args.threads).pipeline(config)
+        with tqdm(total=pipeline.total_steps(args.n), desc="sample", unit="step") as bar:
+            samples = list(
+                pipeline.generate(range(args.seed, args.seed + args.n), on_step=bar.update)
             )
-        written = model.write(meshes, args.out, args.format)
+        written = write_meshes(samples, args.out, args.format)
+    except FieldError as exc:
+        flag = "--" + exc.field.replace("_", "-")
+        known = flag in parser._option_string_actions
+        print(f"Error: {f'{flag} {exc.value}: {exc.problem}' if known else exc}", file=sys.stderr)
+        return 1
     except MdError as exc:
         print(f"Error: {exc}", file=sys.stderr)
         return 1
-    empty = sum(mesh.is_empty for mesh in meshes)
+    empty = len(samples) - len(written)
     print(
         f"{len(written)} meshes ({empty} empty) in {time.perf_counter() - began:.1f} s "
         f"-> {args.out}"

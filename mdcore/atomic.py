@@ -23,6 +23,7 @@ import stat
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from mdcore.errors import MdError
 
@@ -157,6 +158,17 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+
+
+def atomic_write_npy(path: str | os.PathLike, array: Any) -> Path:
+    """A numpy array as a ``.npy`` file (no pickles)."""
+    import numpy as np
+
+    def write(tmp: Path) -> None:
+        with tmp.open("wb") as file:
+            np.save(file, array, allow_pickle=False)
+
+    return atomic_write(path, write)
 
 
 def clean_stale_temps(folder: str | os.PathLike, older_than_s: float = STALE_AFTER_S) -> int:

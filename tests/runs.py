@@ -40,7 +40,7 @@ def synthetic_dataset(folder: Path, *, resolution: int = 8, n: int = 4, seed: in
 def train_tiny(data: Path, run: Path, *, denoiser: str = "unet3d", steps: int = 8) -> Path:
     """A few steps of the ``tiny`` preset: weights that are not the zero-initialised ones."""
     from mdcore.train.data import GridDataset
-    from mdcore.train.loop import train
+    from mdcore.train.session import train
 
     options = {"steps": steps, "batch": 2, "checkpoint_every": steps, "lr": 1e-3}
     train(GridDataset.load(data), run, denoiser=denoiser, preset="tiny", options=options)
@@ -54,25 +54,10 @@ def record_state(path: Path) -> torch.Tensor:
     return torch.cat([record.sdf[:, None], record.deform], 1)
 
 
-def on_run(run: Path, generate, *args, **kwargs):
-    """``generate(model, grid, schedule, *args, ...)`` with the run's EMA network on the CPU;
-    ``generate`` is mdcore.diffusion's sample or interpolate."""
-    from mdcore.train.checkpoint import load_checkpoint
+def run_pipeline(run: Path, **config):
+    """The run's generation pipeline on the CPU (its EMA network), with a SampleConfig of
+    ``config``."""
+    from mdcore.diffusion.config import SampleConfig
+    from mdcore.diffusion.torch_pipeline import from_run
 
-    checkpoint = load_checkpoint(run, "cpu")
-    return generate(
-        checkpoint.model,
-        checkpoint.grid,
-        checkpoint.schedule,
-        *args,
-        deform_scale=checkpoint.config.deform_scale,
-        device=torch.device("cpu"),
-        **kwargs,
-    )
-
-
-def sample_run(run: Path, n: int, config, condition=None) -> list:
-    """``n`` samples of the run's EMA network on the CPU (mdcore.diffusion.sampling.sample)."""
-    from mdcore.diffusion.sampling import sample
-
-    return on_run(run, sample, n, config, condition=condition)
+    return from_run(run, SampleConfig(**config), device="cpu")

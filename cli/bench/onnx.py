@@ -7,6 +7,7 @@ ratio; a last table times the whole torch-free runtime path per mesh.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import tempfile
 import time
@@ -18,7 +19,8 @@ import torch
 from tqdm import tqdm
 
 from md_cli.bench.table import Measured, measured_table, median_ms
-from md_cli.options import ManyValues
+from md_cli.options import SAMPLING, ManyValues, component_option
+from mdcore.diffusion.config import SampleConfig
 
 CPU = torch.device("cpu")
 
@@ -45,7 +47,7 @@ def time_denoiser(
     x_np, t_np = x.numpy(), t.numpy()
     with torch.no_grad():
         ms = interleaved_ms(
-            {"torch ms": lambda: model(x, t), "ort ms": lambda: onnx.predict_eps(x_np, t_np)},
+            {"torch ms": lambda: model(x, t), "ort ms": lambda: onnx(x_np, t_np)},
             repeats,
         )
     row = Measured({"batch": str(batch), "threads": str(threads or "default")})
@@ -53,15 +55,17 @@ def time_denoiser(
     return row
 
 
-def time_runtime(onnx, n: int, steps: int, sampler: str) -> Measured:
-    """Seconds per mesh of the runtime path: sampling (with refinement: two passes of
-    ``steps``), then extraction and clean-up."""
+def time_runtime(onnx, n: int, config: SampleConfig) -> Measured:
+    """Seconds per mesh of the runtime's pipeline, all ``n`` in one batch: sampling (with
+    refinement: two passes of the steps), then extraction and clean-up."""
+    pipeline = onnx.pipeline(dataclasses.replace(config, batch=n))
     began = time.perf_counter()
-    states = onnx.sample_states(n, sampler=sampler, steps=steps, batch=n)
+    states = pipeline.states(range(n))
     sampled = time.perf_counter()
-    meshes = onnx.to_meshes(states)
+    meshes = pipeline.meshes(states)
     done = time.perf_counter()
-    row = Measured({"n": str(n), "sampler": sampler, "steps": str(steps)})
+    config = pipeline.config
+    row = Measured({"n": str(n), "sampler": config.sampler, "steps": str(config.steps)})
     row.values["sample s/mesh"] = (sampled - began) / n
     row.values["extract s/mesh"] = (done - sampled) / n
     row.values["total s/mesh"] = (done - began) / n
@@ -88,11 +92,9 @@ def format_tables(denoiser_rows: list[Measured], runtime_row: Measured) -> str:
     type=click.IntRange(1),
     help="CPU threads for torch and onnxruntime alike [default: each library's own].",
 )
-@click.option(
-    "--steps", type=click.IntRange(1), default=10, show_default=True, help="Runtime path."
-)
+@click.option("--steps", default=SAMPLING.steps, show_default=True, type=int, help="Runtime path.")
 @click.option("--n", type=click.IntRange(1), default=2, show_default=True, help="Runtime meshes.")
-@click.option("--sampler", default="ddim", show_default=True, help="Runtime path.")
+@component_option("sampler", help="Runtime path: a registered sampler, or auto.")
 @click.option(
     "--repeats", type=click.IntRange(1), default=5, show_default=True, help="Timed calls."
 )
@@ -116,7 +118,8 @@ def command(run, batch, threads, steps, n, sampler, repeats) -> None:
     from mdcore import registry
     from mdcore.train.checkpoint import load_checkpoint
 
-    registry.get("sampler", sampler)  # an unknown name fails before the export
+    config = dataclasses.replace(SAMPLING, sampler=sampler, steps=steps)
+    registry.pick("sampler", sampler, CPU)  # an unknown name fails before the export
     if threads is not None:
         torch.set_num_threads(threads)
     model = load_checkpoint(run, CPU).model
@@ -128,5 +131,5 @@ def command(run, batch, threads, steps, n, sampler, repeats) -> None:
         rows = []
         for b in tqdm(batch, desc="bench onnx", file=sys.stderr, leave=False):
             rows.append(time_denoiser(model, onnx, b, repeats, threads))
-        runtime_row = time_runtime(onnx, n, steps, sampler)
+        runtime_row = time_runtime(onnx, n, config)
     click.echo(format_tables(rows, runtime_row))

@@ -1,8 +1,9 @@
 """``md bench sample``: seconds per batch and per shape of the generation loop.
 
 Random weights stand in for a trained run (the time does not depend on them): the loop is
-what ``md sample`` runs, one pass of the sampler over its steps with the denoiser, without
-refinement (which runs the same pass a second time) and without extraction.
+the generation pipeline's (``md sample``'s), one pass of the sampler over its steps with the
+denoiser, without refinement (which runs the same pass a second time) and without
+extraction.
 """
 
 from __future__ import annotations
@@ -13,47 +14,51 @@ import sys
 import time
 
 import click
-import torch
 from tqdm import tqdm
 
 from md_cli.bench.table import Measured, measured_table, sync
 from md_cli.options import ManyValues, component_option, device_option
 from mdcore import registry
+from mdcore.diffusion.config import SampleConfig
 from mdcore.diffusion.denoiser import PRECISIONS
-from mdcore.diffusion.loop import generate
-from mdcore.diffusion.sampling import eps_predictor
+from mdcore.diffusion.pipeline import Pipeline
 from mdcore.diffusion.schedule import NoiseSchedule
+from mdcore.diffusion.torch_pipeline import TorchPredictor
 from mdcore.errors import MdError
 
 
-def _model(denoiser: str, preset: str, grid, device, compile_: bool):
+def _model(denoiser: str, preset: str, grid, device):
     factory = registry.get("denoiser", denoiser)
-    model = factory(grid, factory.config_class.preset(preset)).to(device).eval()
-    return torch.compile(model) if compile_ else model
+    return factory(grid, factory.config_class.preset(preset)).to(device).eval()
 
 
-def time_sampling(model, grid, sampler_name, steps, batch, precision, device) -> list[float]:
-    """Seconds of each step of one batch through the whole loop (after a one-step warm-up),
-    the device synchronised after every step (a step is a whole network call: the sync
-    costs no overlap worth counting, and a slow step, such as a recompilation, shows)."""
-    schedule = NoiseSchedule()
-    predict = eps_predictor(model, precision)
-    generator = torch.Generator(device).manual_seed(0)
-    x_T = torch.randn(batch, grid.num_verts, 4, device=device, generator=generator)
-    warm = registry.get("sampler", sampler_name)(schedule)
-    warm.set_timesteps(1)
+def time_sampling(predictor, grid, sampler: str, steps: int, batch: int, device) -> list[float]:
+    """Seconds of each step of one batch through the pipeline's loop (after a one-step
+    warm-up), the device synchronised after every step (a step is a whole network call:
+    the sync costs no overlap worth counting, and a slow step, such as a recompilation,
+    shows). The first step's time includes the batch's starting noise, drawn on the host."""
     ends = []
 
     def lap() -> None:
         sync(device)
         ends.append(time.perf_counter())
 
-    with torch.no_grad():
-        generate(predict, warm, x_T, generator=generator)
-        sampler = registry.get("sampler", sampler_name)(schedule)
-        sampler.set_timesteps(steps)
-        lap()
-        generate(predict, sampler, x_T, generator=generator, progress=lap)
+    def pipeline(steps: int) -> Pipeline:
+        config = SampleConfig(sampler=sampler, steps=steps, refine=False, batch=batch)
+        return Pipeline.create(
+            predictor,
+            grid,
+            NoiseSchedule(),
+            sampler=(sampler, registry.get("sampler", sampler)),
+            extractor=None,  # the loop alone: no extraction
+            deform_scale=1.0,
+            config=config,
+        )
+
+    pipeline(1).states(range(batch))
+    timed = pipeline(steps)
+    lap()
+    timed.states(range(batch), on_step=lap)
     return [b - a for a, b in itertools.pairwise(ends)]
 
 
@@ -94,7 +99,9 @@ def command(res, denoiser, preset, samplers, steps, batch, precision, compile_, 
         registry.get("sampler", name)  # unknown names fail before any timing
     denoiser = registry.pick("denoiser", denoiser, device)
     grid = registry.get("grid", registry.pick("grid", "auto", device))(resolution=res)
-    model = _model(denoiser, preset, grid, device, compile_)
+    predictor = TorchPredictor(
+        _model(denoiser, preset, grid, device), precision=precision, compile=compile_
+    )
     rows = []
     with tqdm(total=len(samplers), desc="bench sample", file=sys.stderr, leave=False) as bar:
         for name, n in zip(samplers, steps, strict=True):
@@ -109,7 +116,7 @@ def command(res, denoiser, preset, samplers, steps, batch, precision, compile_, 
                     "device": str(device),
                 }
             )
-            laps = time_sampling(model, grid, name, n, batch, precision, device)
+            laps = time_sampling(predictor, grid, name, n, batch, device)
             row.values["s/batch"] = sum(laps)
             row.values["s/shape"] = sum(laps) / batch
             row.values["ms/step"] = statistics.median(laps) * 1e3

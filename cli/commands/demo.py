@@ -14,7 +14,10 @@ from pathlib import Path
 import click
 
 from md_cli.options import SEED, device_option
+from mdcore.diffusion.config import SampleConfig
 
+#: how the demo samples (fewer steps than md sample's default: a minute on a laptop CPU)
+DEMO = SampleConfig.preset("demo")
 #: --from-scratch holds out this share of its shapes as the test split
 SCRATCH_TEST_FRACTION = 0.25
 
@@ -36,10 +39,10 @@ def _md(verb: str, *args: object, **options: object) -> None:
 @click.option("--n", "count", default=8, show_default=True, type=click.IntRange(1))
 @click.option(
     "--steps",
-    default=30,
+    default=DEMO.steps,
     show_default=True,
-    type=click.IntRange(1),
-    help="DDIM steps (refinement runs as many again).",
+    type=int,
+    help="Sampler steps (refinement runs as many again): SampleConfig's demo preset.",
 )
 @click.option("--seed", default=0, show_default=True, type=SEED)
 @click.option(

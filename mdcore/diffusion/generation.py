@@ -2,9 +2,9 @@
 
 ``sample_grids`` runs the generation loop, rounds the SDFs to ±1 and (refinement, on by
 default) regenerates the offsets with the rounded SDFs held fixed by replacement;
-``grids_to_meshes`` extracts and cleans. The torch pipeline (``md sample``) and the torch-free
-runtime (``md_exporters.runtime``) both call these, with their own eps predictor and
-extractor.
+``grids_to_meshes`` extracts and cleans; ``seeded_noise`` draws what a batch of seeds starts
+from. :class:`~mdcore.diffusion.pipeline.Pipeline` calls these on its predictor's arrays, the
+torch network's or the torch-free runtime's.
 """
 
 from __future__ import annotations
@@ -32,10 +32,6 @@ def round_sdf(x: Array) -> Array:
     """x [B, V, 4] with the SDF channel rounded to ±1 (0 counts as outside: +1)."""
     signs = as_values((x[..., :1] >= 0) * 2 - 1, x)
     return where(as_mask(SDF_CHANNEL, x), signs, x)
-
-
-#: the largest seed a sample takes (md sample --seed, the runtime's --seed)
-MAX_SEED = 2**32 - 1
 
 
 def seeded_noise(

@@ -5,11 +5,8 @@ pipeline and the torch-free onnxruntime sampler run the same code.
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any
-
-import numpy as np
 
 from mdcore.diffusion.arrays import (
     Array,
@@ -21,18 +18,10 @@ from mdcore.diffusion.arrays import (
 )
 from mdcore.diffusion.sampler import Sampler
 from mdcore.diffusion.schedule import NoiseSchedule
-from mdcore.errors import MdError
+from mdcore.errors import FieldError, MdError
 
 #: ``predict_eps(x [B, V, C], t [B] int64) -> eps [B, V, C]``
 PredictEps = Callable[[Array, Array], Array]
-
-
-def initial_noise(
-    shape: Sequence[int], *, like: Array | None = None, generator: Any = None
-) -> Array:
-    """x_T: a standard-normal draw of ``shape`` (e.g. [B, V, 4]) with ``like``'s kind, dtype
-    and device; numpy float32 (what the exported model takes) without ``like``."""
-    return standard_normal(shape, np.zeros((), np.float32) if like is None else like, generator)
 
 
 def _vertex_keep(vertex_mask: Array | None, x: Array) -> Array | None:
@@ -52,6 +41,18 @@ def _noised_known(schedule: NoiseSchedule, known: Array, t: int, generator: Any)
     if t < 0:
         return known
     return schedule.q_sample(known, t, standard_normal(known.shape, known, generator))
+
+
+def check_free_last(free_last: int, steps: int) -> None:
+    """:raises FieldError: ``free_last`` does not leave the known entries held for at least
+    the first of ``steps`` steps (freed for all of them, nothing would hold them)."""
+    if isinstance(free_last, bool) or not isinstance(free_last, int) or not 0 <= free_last < steps:
+        raise FieldError(
+            "free_last",
+            free_last,
+            f"must be 0 to {steps - 1}: fewer than the {steps} steps, or nothing holds the "
+            "known entries (MeshDiffusion frees the last 50 of 1000)",
+        )
 
 
 def generate(
@@ -81,9 +82,9 @@ def generate(
         first step the known entries become ``q_sample(known, t_0, x_T)``; after each step to
         label p they are replaced by ``q_sample(known, p, z)`` with a fresh draw z (made after
         the sampler's own draw), and after the last step they equal ``known`` exactly.
-    :param free_last: the last ``free_last`` steps replace nothing, so the known entries
-        move with the rest and settle into agreement with it (MeshDiffusion's completion
-        frees them for the last 50 of 1000 steps); 0 holds them to the end.
+    :param free_last: the last ``free_last`` steps (fewer than all) replace nothing, so the
+        known entries move with the rest and settle into agreement with it (MeshDiffusion's
+        completion frees them for the last 50 of 1000 steps); 0 holds them to the end.
     :param generator: the RNG of every draw (``numpy.random.Generator`` or ``torch.Generator``);
         None uses the global one.
     :param progress: called with no arguments after every step (e.g. ``tqdm.update``).
@@ -95,11 +96,7 @@ def generate(
         )
     keep = _vertex_keep(vertex_mask, x_T)
     timesteps = sampler.timesteps.tolist()
-    if not 0 <= free_last <= len(timesteps):
-        raise MdError(
-            f"free_last is {free_last}, but the sampler has {len(timesteps)} steps; "
-            f"give 0 to {len(timesteps)}"
-        )
+    check_free_last(free_last, len(timesteps))
     replaced = len(timesteps) - free_last
     x = x_T
     if known is not None:
@@ -118,27 +115,3 @@ def generate(
         if progress is not None:
             progress()
     return x
-
-
-def slerp(a: Array, b: Array, w: float) -> Array:
-    """Spherical interpolation between two noise arrays of one shape, w in [0, 1].
-
-    High-dimensional Gaussian noise lies near a sphere; the straight line between two draws
-    cuts inside it (its norm dips by up to sqrt(2) halfway), where the model never saw inputs.
-    The arc keeps the norm. The angle is taken over the whole arrays; opposite arrays have
-    no one arc between them and are refused.
-    """
-    norms = math.sqrt(float((a * a).sum()) * float((b * b).sum()))
-    # rounding can put the cosine of (anti)parallel arrays a hair outside [-1, 1]
-    theta = math.acos(min(1.0, max(-1.0, float((a * b).sum()) / norms)))
-    if theta < 1e-6:  # parallel: the arc is the line, and sin(theta) would divide by ~0
-        return (1 - w) * a + w * b
-    if theta > math.pi - 1e-6:
-        raise MdError(
-            "slerp between opposite arrays (b = -c a) is not defined: every half circle joins "
-            "them; interpolate between two different draws"
-        )
-    # coefficients first: at w = 0 and 1 they are exactly 1 and 0, so the ends are a and b
-    # themselves, bit for bit (an interpolation's end frames are then the plain samples)
-    sin = math.sin(theta)
-    return (math.sin((1 - w) * theta) / sin) * a + (math.sin(w * theta) / sin) * b

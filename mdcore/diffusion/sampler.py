@@ -9,13 +9,15 @@ keeps its dtype and device.
 
 from __future__ import annotations
 
+import inspect
+from collections.abc import Callable, Mapping
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from mdcore.diffusion.arrays import Array, standard_normal
 from mdcore.diffusion.schedule import NoiseSchedule
-from mdcore.errors import MdError
+from mdcore.errors import FieldError, MdError
 
 
 @runtime_checkable
@@ -27,6 +29,13 @@ class Sampler(Protocol):
     @property
     def timesteps(self) -> np.ndarray:
         """Labels to step through, int64 [n], descending, in [0, T)."""
+        ...
+
+    @property
+    def deterministic(self) -> bool:
+        """Whether ``step`` adds no noise, so a sample is a smooth function of its starting
+        noise (interpolation needs that). A sampler without the property counts as
+        stochastic."""
         ...
 
     def set_timesteps(self, n: int) -> None:
@@ -91,10 +100,13 @@ class SamplerBase:
     def timesteps(self) -> np.ndarray:
         return self._timesteps
 
+    #: every built-in sampler but DDIM at eta 0 adds noise at each step
+    deterministic = False
+
     def set_timesteps(self, n: int) -> None:
         T = self.schedule.num_timesteps
         if not isinstance(n, int | np.integer) or isinstance(n, bool) or not 1 <= n <= T:
-            raise MdError(f"the number of sampling steps must be an integer in [1, {T}], got {n!r}")
+            raise FieldError("steps", n, f"must be an integer in [1, {T}], the schedule's T")
         labels = self._spaced(T, int(n))
         labels.setflags(write=False)
         self._timesteps = labels
@@ -128,3 +140,22 @@ class SamplerBase:
         if tuple(noise.shape) != tuple(x.shape):
             raise MdError(f"noise has shape {tuple(noise.shape)}; it must match x {tuple(x.shape)}")
         return noise
+
+
+def build_sampler(
+    name: str,
+    factory: Callable[..., Sampler],
+    schedule: NoiseSchedule,
+    options: Mapping[str, Any],
+) -> Sampler:
+    """The sampler ``factory`` (registered as ``name``) over ``schedule`` with ``options``
+    (e.g. DDIM's ``eta``).
+
+    :raises FieldError: the sampler takes no option of that name.
+    """
+    parameters = inspect.signature(factory).parameters
+    if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+        for key, value in options.items():
+            if key not in parameters:
+                raise FieldError(key, value, f"does not apply to the {name} sampler; drop it")
+    return factory(schedule, **options)

@@ -141,7 +141,3 @@ class NoiseSchedule(StrictConfig):
     def eps_to_score(self, eps: Array, t: Any) -> Array:
         """grad log p_t(x_t) = -eps / sqrt(1 - abar_t)."""
         return -eps / coefficient(self.sqrt_one_minus_alphas_cumprod, t, eps)
-
-    def score_to_eps(self, score: Array, t: Any) -> Array:
-        """eps = -sqrt(1 - abar_t) score."""
-        return -score * coefficient(self.sqrt_one_minus_alphas_cumprod, t, score)

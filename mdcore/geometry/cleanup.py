@@ -8,14 +8,16 @@ are small next to the largest one are removed, then a few explicit Laplacian ste
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
+from mdcore.config import StrictConfig
 from mdcore.geometry.mesh import Mesh
 
 
 @dataclass(frozen=True)
-class CleanupConfig:
+class CleanupConfig(StrictConfig):
     """How :func:`postprocess` cleans a mesh.
 
     :ivar min_component_fraction: drop a connected component with fewer faces than this
@@ -30,6 +32,8 @@ class CleanupConfig:
     min_component_faces: int = 0
     smooth_iterations: int = 5
     smooth_lambda: float = 0.25
+
+    KIND: ClassVar[str] = "clean-up config"
 
 
 DEFAULT_CLEANUP = CleanupConfig()

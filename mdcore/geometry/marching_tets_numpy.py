@@ -53,3 +53,11 @@ def _one(grid: TetGrid, sdf: np.ndarray, positions: np.ndarray) -> Mesh:
     s_a, s_b = sdf[a][:, None], sdf[b][:, None]
     verts = (positions[a] * s_b - positions[b] * s_a) / (s_b - s_a)
     return Mesh(verts, faces, tet_index)
+
+
+class NumpyMarchingTets:
+    """:func:`extract_numpy` as an extractor object (:class:`mdcore.protocols.Extractor`),
+    the torch-free pipeline's."""
+
+    def extract(self, grid: TetGrid, sdf: np.ndarray, positions: np.ndarray) -> list[Mesh]:
+        return extract_numpy(grid, sdf, positions)

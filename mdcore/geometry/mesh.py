@@ -48,6 +48,16 @@ class Mesh:
         tet = None if self.tet_index is None else self.tet_index.to(device)
         return Mesh(self.verts.to(device), self.faces.to(device), tet)
 
+    def as_torch(self) -> Mesh:
+        """This mesh with torch tensors: itself if it holds them, else its numpy arrays as
+        tensors on the CPU (same dtypes)."""
+        if hasattr(self.verts, "detach"):
+            return self
+        import torch
+
+        tet = None if self.tet_index is None else torch.from_numpy(self.tet_index)
+        return Mesh(torch.from_numpy(self.verts), torch.from_numpy(self.faces), tet)
+
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """``(verts [N, 3] float64, faces [F, 3] int64)`` as numpy, from torch or numpy."""
         return (

@@ -60,6 +60,7 @@ def shaded_views(
     The mesh is centred on its bounding box and the cameras are put far enough away that its
     bounding sphere fills the frame.
     """
+    mesh = mesh.as_torch()
     device = renderer.device or mesh.verts.device
     if mesh.is_empty:
         return torch.ones(views, size, size, 3)
@@ -90,6 +91,7 @@ def shaded_render(
     height, width = image_size(size)
     if mesh.is_empty:
         return torch.ones(len(cameras), height, width, 3)
+    mesh = mesh.as_torch()
     device = renderer.device or mesh.verts.device
     cameras, mesh = cameras.to(device), mesh.to(device)
     camera_lights = torch.tensor(PREVIEW_LIGHTS, device=device)
@@ -144,3 +146,12 @@ def render_sheet(
     sheet = contact_sheet(torch.stack(rows))
     write_png(path, sheet)
     return sheet
+
+
+def camera_row(
+    meshes: Sequence[Mesh], camera: Cameras, size: Size, renderer: Renderer
+) -> np.ndarray:
+    """One row of a contact sheet: every mesh from the same ``camera`` [1], so the shapes
+    are comparable (an interpolation's frames); [H, W, 3] floats in [0, 1]."""
+    tiles = [shaded_render(mesh, camera, size, renderer)[0] for mesh in meshes]
+    return contact_sheet(torch.stack(tiles)[None])

@@ -51,6 +51,10 @@ class DDIMSampler(SamplerBase):
         self.spacing = spacing
         super().__init__(schedule, clip_x0=clip_x0)
 
+    @property
+    def deterministic(self) -> bool:
+        return self.eta == 0
+
     def _spaced(self, num_timesteps: int, n: int) -> np.ndarray:
         return SPACINGS[self.spacing](num_timesteps, n)
 

@@ -152,7 +152,7 @@ def test_bad_model_file_is_one_error_line(exported, tmp_path, make, message):
 
 def test_bad_out_or_sampler_is_one_line_before_any_sampling(exported, tmp_path, monkeypatch):
     calls = []
-    monkeypatch.setattr(OnnxModel, "predict_eps", lambda self, x, t: calls.append(t))
+    monkeypatch.setattr(OnnxModel, "__call__", lambda self, x, t: calls.append(t))
     (tmp_path / "file").write_text("")
     cases = [
         (["--out", str(tmp_path / "file")], f"Error: --out {tmp_path / 'file'} is a file"),
@@ -205,10 +205,10 @@ def test_wrong_input_shape_names_the_shapes(exported):
     model = OnnxModel.load(exported.onnx, threads=1)
     num_verts = model.grid.num_verts
     x = np.zeros((2, num_verts, 4), np.float32)
-    eps = model.predict_eps(x, np.array([10, 900]))
+    eps = model(x, np.array([10, 900]))
     assert eps.shape == (2, num_verts, 4) and eps.dtype == np.float32
     expected = rf"the model takes x \[B, {num_verts}, 4\] and t \[B\]"
     with pytest.raises(InputError, match=rf"{expected}; got x \[2, {num_verts + 1}, 4\]"):
-        model.predict_eps(np.zeros((2, num_verts + 1, 4), np.float32), np.array([1, 2]))
+        model(np.zeros((2, num_verts + 1, 4), np.float32), np.array([1, 2]))
     with pytest.raises(InputError, match=rf"{expected}; got x \[2, {num_verts}, 4\] and t \[3\]"):
-        model.predict_eps(x, np.array([1, 2, 3]))
+        model(x, np.array([1, 2, 3]))

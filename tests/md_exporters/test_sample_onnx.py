@@ -11,6 +11,7 @@ from click.testing import CliRunner
 
 from md_cli.main import build_cli
 from md_exporters.runtime import OnnxModel
+from mdcore.diffusion.config import SampleConfig
 from mdcore.records.record import load_record
 
 
@@ -29,10 +30,8 @@ def test_sample_from_an_export_writes_what_a_run_would(exported, tmp_path):
     assert all(line["seconds"] > 0 for line in lines)
     assert (tmp_path / "preview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # the records hold the runtime's grid states: batches of 2, sample i from seed i
-    model = OnnxModel.load(exported.onnx)
-    first = model.sample_states(2, sampler="ddim", steps=4, seed=0, batch=2)
-    last = model.sample_states(1, sampler="ddim", steps=4, seed=2, batch=1)
-    states = np.concatenate([first, last])
+    pipeline = OnnxModel.load(exported.onnx).pipeline(SampleConfig(sampler="ddim", steps=4))
+    states = pipeline.states([0, 1, 2])
     for line, state in zip(lines, states, strict=True):
         record = load_record(tmp_path / line["record"])
         assert (record.grid, record.resolution) == ("bcc", 8)

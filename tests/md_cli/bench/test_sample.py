@@ -4,6 +4,7 @@ from click.testing import CliRunner
 from md_cli.bench.sample import time_sampling
 from md_cli.main import build_cli
 from mdcore import registry
+from mdcore.diffusion.torch_pipeline import TorchPredictor
 
 
 def test_bench_sample_prints_a_row_per_sampler():
@@ -30,7 +31,7 @@ def test_time_sampling_times_every_step():
     model = factory(grid, factory.config_class.preset("tiny")).eval()
     calls = []
     model.register_forward_pre_hook(lambda module, args: calls.append(args[1]))
-    laps = time_sampling(model, grid, "ddim", 5, 2, "fp32", torch.device("cpu"))
+    laps = time_sampling(TorchPredictor(model), grid, "ddim", 5, 2, torch.device("cpu"))
     # the warm-up's one call, then one lap per timed call
     assert len(calls) == 6 and len(laps) == 5 and all(lap > 0 for lap in laps)
 

@@ -13,7 +13,7 @@ import trimesh
 from click.testing import CliRunner
 
 from md_cli.main import build_cli
-from mdcore.fit.one_view import ViewCamera
+from mdcore.fit.view_camera import ViewCamera
 from tests.runs import record_state as state
 
 FAST = ("--n", "2", "--steps", "3", "--fit-preset", "fast", "--device", "cpu")
@@ -112,7 +112,7 @@ def test_a_depth_of_the_wrong_size_or_a_camera_missing_fields_is_one_line(
     del values["fov_deg"], values["size"]
     (tmp_path / "camera.json").write_text(json.dumps(values))
     result = complete(cli, tiny_unet_run, tmp_path / "o", *given, *FAST, code=1)
-    one_line_error(result, "missing fov_deg, size", "docs/generation.md")
+    one_line_error(result, "camera.json: missing fov_deg, size; the camera file holds eye, ")
 
 
 @pytest.mark.parametrize(
@@ -121,7 +121,10 @@ def test_a_depth_of_the_wrong_size_or_a_camera_missing_fields_is_one_line(
         ((), "give the view as --mesh FILE"),
         (("--depth", "d.npy"), "--depth needs --camera"),
         (("--depth", "d.npy", "--camera", "c.json", "--view", "1"), "--view and --size go with"),
-        (("--mesh", "m.obj", "--steps", "4", "--free-last", "4"), "--free-last 4 frees every"),
+        (
+            ("--mesh", "m.obj", "--steps", "4", "--free-last", "4"),
+            "--free-last 4: must be 0 to 3: fewer than the 4 steps",
+        ),
     ],
 )
 def test_bad_arguments_are_one_line(cli, tmp_path, args, message):

@@ -76,9 +76,9 @@ def test_interpolate_ends_at_the_md_sample_shapes_of_the_seeds(cli, tiny_unet_ru
 @pytest.mark.parametrize(
     ("seeds", "error"),
     [
-        (["4", "4"], "Error: --seeds 4 4: give two different seeds\n"),
-        (["4"], "Error: --seeds 4: give two seeds, the ends, e.g. --seeds 1 2\n"),
-        (["1", "2", "3"], "Error: --seeds 1 2 3: give two seeds, the ends, e.g. --seeds 1 2\n"),
+        (["4", "4"], "Error: --seeds 4 4: give two different seeds, the ends\n"),
+        (["4"], "Error: --seeds 4: give two different seeds, the ends\n"),
+        (["1", "2", "3"], "Error: --seeds 1 2 3: give two different seeds, the ends\n"),
     ],
 )
 def test_seeds_that_are_not_two_different_ones_are_one_line(cli, tmp_path, seeds, error):

@@ -76,12 +76,12 @@ def test_same_seed_same_files(cli, tiny_unet_run, tmp_path):
 
 
 def test_an_empty_sample_is_reported_not_dropped(cli, tiny_unet_run, tmp_path, monkeypatch):
-    from mdcore.diffusion import sampling
+    from mdcore.diffusion import pipeline
 
     def all_outside(predict, sampler, x_T, **kwargs):
         return torch.cat([torch.ones_like(x_T[..., :1]), torch.zeros_like(x_T[..., 1:])], -1)
 
-    monkeypatch.setattr(sampling, "sample_grids", all_outside)
+    monkeypatch.setattr(pipeline, "sample_grids", all_outside)
     result = sample(cli, tiny_unet_run, tmp_path, "--n", "2", "--steps", "2")
     assert "sample 0 (seed 0) came out empty: no surface" in result.output
     assert "0 meshes, 2 empty" in result.output
@@ -103,8 +103,14 @@ def test_bad_inputs_are_one_line(cli, tmp_path):
 @pytest.mark.parametrize(
     ("args", "code", "message"),
     [
-        (["--sampler", "ddpm", "--eta", "0.5"], 1, "--eta does not apply to the ddpm sampler"),
-        (["--sampler", "euler-maruyama", "--eta", "0"], 1, "--eta does not apply to the euler"),
+        (["--sampler", "ddpm", "--eta", "0.5"], 1, "--eta 0.5: does not apply to the ddpm sampler"),
+        (
+            ["--sampler", "euler-maruyama", "--eta", "0"],
+            1,
+            "--eta 0.0: does not apply to the euler",
+        ),
+        (["--steps", "0"], 1, "Error: --steps 0: must be an integer in [1, 1000]"),
+        (["--batch", "0"], 1, "Error: --batch 0: must be an integer of at least 1"),
         (["--seed", "99999999999999999999"], 2, "is not in the range 0<=x<=4294967295"),
     ],
 )

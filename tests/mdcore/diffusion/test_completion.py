@@ -3,17 +3,19 @@ them (exactly, or free in the last steps) while seeds change only the rest."""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import trimesh
 
 from mdcore import get
 from mdcore.diffusion.completion import TOLERANCE_STEPS, known_vertices, view_condition
-from mdcore.diffusion.sampling import Condition, SampleConfig
+from mdcore.diffusion.pipeline import Condition
+from mdcore.fit.depth_view import render_view
 from mdcore.fit.fitter import FitResult
-from mdcore.fit.one_view import ViewCamera, render_view
+from mdcore.fit.view_camera import ViewCamera
 from mdcore.geometry.mesh import Mesh
 from mdcore.train.checkpoint import load_checkpoint
-from tests.runs import sample_run
+from tests.runs import run_pipeline
 
 GRID = get("grid", "bcc")(resolution=16)
 FACE_Z = 0.25  # the box's face towards the camera
@@ -59,13 +61,15 @@ def test_the_condition_holds_the_fit_state_at_the_known_vertices():
     sdf = torch.where(torch.rand(GRID.num_verts) < 0.5, -1.0, 1.0)
     fit = FitResult(sdf, torch.rand(GRID.num_verts, 3) - 0.5, float("nan"), float("nan"))
     condition = view_condition(GRID, view, fit, free_last=3)
-    assert torch.equal(condition.known, torch.cat([sdf[:, None], fit.deform], 1))
-    assert torch.equal(condition.mask[:, 0], known_vertices(GRID, view))
+    np.testing.assert_array_equal(condition.known, torch.cat([sdf[:, None], fit.deform], 1))
+    np.testing.assert_array_equal(condition.mask[:, 0], known_vertices(GRID, view))
+    assert condition.known.dtype == np.float32 and condition.mask.dtype == bool
     assert condition.mask.shape == (GRID.num_verts, 1) and condition.free_last == 3
 
 
 def complete(run, condition: Condition, n: int = 3, **options):
-    return sample_run(run, n, SampleConfig(steps=4, batch=2, cleanup=None, **options), condition)
+    pipeline = run_pipeline(run, steps=4, batch=2, cleanup=None, **options)
+    return list(pipeline.generate(range(n), condition=condition))
 
 
 def tiny_condition(run, free_last: int = 0) -> Condition:
@@ -75,17 +79,17 @@ def tiny_condition(run, free_last: int = 0) -> Condition:
     sdf = torch.where(torch.rand(grid.num_verts, generator=generator) < 0.4, -1.0, 1.0)
     deform = torch.rand(grid.num_verts, 3, generator=generator) - 0.5
     mask = torch.rand(grid.num_verts, 1, generator=generator) < 0.5
-    return Condition(torch.cat([sdf[:, None], deform], 1), mask, free_last)
+    return Condition(torch.cat([sdf[:, None], deform], 1).numpy(), mask.numpy(), free_last)
 
 
 def test_known_entries_end_exactly_at_their_input_and_seeds_change_only_the_rest(tiny_unet_run):
     condition = tiny_condition(tiny_unet_run)
-    known = condition.mask.expand(-1, 4)
+    known = np.broadcast_to(condition.mask, condition.known.shape)
     for refine in (True, False):
         samples = complete(tiny_unet_run, condition, refine=refine)
         for s in samples:
-            assert torch.equal(s.x[known], condition.known[known])
-            assert set(s.x[:, 0].unique().tolist()) <= {-1.0, 1.0}
+            np.testing.assert_array_equal(s.x[known], condition.known[known])
+            assert set(np.unique(s.x[:, 0]).tolist()) <= {-1.0, 1.0}
         for a, b in ((0, 1), (0, 2), (1, 2)):  # within a batch and across batches
             changed = samples[a].x != samples[b].x
             assert changed.any() and not changed[known].any()
@@ -93,9 +97,9 @@ def test_known_entries_end_exactly_at_their_input_and_seeds_change_only_the_rest
 
 def test_free_last_lets_the_known_entries_move(tiny_unet_run):
     condition = tiny_condition(tiny_unet_run, free_last=2)
-    known = condition.mask.expand(-1, 4)
+    known = np.broadcast_to(condition.mask, condition.known.shape)
     (held,) = complete(tiny_unet_run, tiny_condition(tiny_unet_run), n=1)
     (freed,) = complete(tiny_unet_run, condition, n=1)
     moved = freed.x[known] != condition.known[known]
     assert moved.any()
-    assert torch.equal(held.x[known], condition.known[known])
+    np.testing.assert_array_equal(held.x[known], condition.known[known])

@@ -96,26 +96,3 @@ def test_grids_to_meshes_is_the_same_with_either_extractor(cleanup):
     for a, b in zip(numpy_meshes, torch_meshes, strict=True):
         np.testing.assert_array_equal(a.faces, b.faces.numpy())
         np.testing.assert_allclose(a.verts, b.verts.numpy(), atol=1e-6)
-
-
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-def test_cuda_sampling_runs_the_unet_channels_last_with_the_same_eps():
-    """eps_predictor makes 3-D convolution weights channels-last on CUDA (cuDNN's faster
-    layout without autograd); the U-Net follows its weights, and predicts the same noise."""
-    from md_plugins.denoisers.unet3d import UNet3DConfig
-    from md_plugins.denoisers.unet3d_network import UNet3D
-    from mdcore.diffusion.sampling import eps_predictor
-
-    grid = build(16)
-    torch.manual_seed(0)
-    model = UNet3D(grid, UNet3DConfig.preset("tiny")).cuda().eval()
-    torch.nn.init.normal_(model.out[-1].weight, std=0.1)
-    x = torch.randn(2, grid.num_verts, 4, device="cuda")
-    t = torch.tensor([5, 900], device="cuda")
-    with torch.no_grad():
-        before = model(x, t)
-        predict = eps_predictor(model, "fp32")
-        assert model.conv_in.weight.is_contiguous(memory_format=torch.channels_last_3d)
-        after = predict(x, t)
-    # cuDNN's convolutions run in TF32 and pick other algorithms per layout
-    assert (after - before).norm() <= 1e-2 * before.norm() and before.abs().max() > 0.01

@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 import torch
 
 from md_plugins.samplers.ddim import DDIMSampler
 from md_plugins.samplers.ddpm import DDPMSampler
-from mdcore.diffusion.loop import generate, initial_noise, slerp
+from mdcore.diffusion.loop import generate
 from mdcore.diffusion.schedule import NoiseSchedule
-from mdcore.errors import MdError
+from mdcore.errors import FieldError, MdError
 
 T = 100
 SCHEDULE = NoiseSchedule(num_timesteps=T)
@@ -108,7 +106,7 @@ def test_free_last_stops_the_replacement_for_exactly_the_last_steps(name):
     assert not np.allclose(freed_x0[where_known], known[where_known])
 
 
-def test_free_last_beyond_the_steps_says_so():
+def test_free_last_must_leave_a_step_that_holds_the_known_entries():
     def run(free_last: int):
         return generate(
             RecordingModel(),
@@ -119,9 +117,11 @@ def test_free_last_beyond_the_steps_says_so():
             free_last=free_last,
         )
 
-    assert np.abs(run(5)).min() > 0  # every step free: the known zeros are not held
-    with pytest.raises(MdError, match="sampler has 5 steps; give 0 to 5"):
-        run(6)
+    assert run(4).shape == (B, V, C)  # the first step still replaces
+    for free_last in (5, 6, -1):  # every step free would hold nothing
+        with pytest.raises(FieldError, match=r"must be 0 to 4: fewer than the 5 steps") as caught:
+            run(free_last)
+        assert (caught.value.field, caught.value.value) == ("free_last", free_last)
 
 
 @pytest.mark.parametrize("kind", ["numpy", "torch"])
@@ -207,54 +207,3 @@ def test_progress_is_called_once_a_step():
 def test_bad_conditioning_says_what_to_fix(options, hint):
     with pytest.raises(MdError, match=hint):
         generate(RecordingModel(), samplers(5)["ddim"], np.ones((B, V, C)), **options)
-
-
-def test_initial_noise_follows_like_and_generator():
-    default = initial_noise((B, V, C), generator=np.random.default_rng(0))
-    assert default.dtype == np.float32 and default.shape == (B, V, C)
-    np.testing.assert_array_equal(
-        default, np.random.default_rng(0).standard_normal((B, V, C)).astype(np.float32)
-    )
-    like = torch.zeros((), dtype=torch.float64)
-    drawn = initial_noise((B, V, C), like=like, generator=torch.Generator().manual_seed(0))
-    assert isinstance(drawn, torch.Tensor) and drawn.dtype == torch.float64
-
-
-def test_slerp_follows_the_arc_between_its_ends():
-    a = np.array([1.0, 0.0, 0.0])
-    b = np.array([0.0, 2.0, 0.0])
-    np.testing.assert_allclose(slerp(a, b, 0.0), a, atol=1e-15)
-    np.testing.assert_allclose(slerp(a, b, 1.0), b, atol=1e-15)
-    # a quarter circle between perpendicular ends: at w = 1/2, sin(pi/4) / sin(pi/2) of each
-    np.testing.assert_allclose(slerp(a, b, 0.5), np.sqrt(0.5) * (a + b), atol=1e-15)
-    half = slerp(torch.from_numpy(a), torch.from_numpy(b), 0.5)
-    np.testing.assert_allclose(half.numpy(), np.sqrt(0.5) * (a + b), atol=1e-15)
-    np.testing.assert_allclose(slerp(a, 3 * a, 0.5), 2 * a)
-
-
-@pytest.mark.parametrize("degrees", [45, 135, 179])
-def test_slerp_halfway_between_ends_at_an_angle(degrees):
-    theta = math.radians(degrees)
-    a = np.array([1.0, 0.0, 0.0])
-    b = np.array([math.cos(theta), math.sin(theta), 0.0])
-    coefficient = math.sin(theta / 2) / math.sin(theta)
-    np.testing.assert_allclose(slerp(a, b, 0.5), coefficient * (a + b), atol=1e-14)
-    np.testing.assert_allclose(slerp(2 * a, b, 0.5), coefficient * (2 * a + b), atol=1e-14)
-
-
-def test_slerp_of_nearly_parallel_and_of_opposite_arrays():
-    # seed 5: the cosine of a and 3a rounds to 1 + 2e-16, outside acos's domain
-    a = np.random.default_rng(5).standard_normal(7)
-    b = 3 * a
-    assert float((a * b).sum()) / math.sqrt(float((a * a).sum()) * float((b * b).sum())) > 1
-    np.testing.assert_allclose(slerp(a, b, 0.25), 1.5 * a, rtol=1e-12)
-    with pytest.raises(MdError, match="opposite arrays"):
-        slerp(a, -3 * a, 0.5)
-
-
-def test_slerp_ends_are_its_inputs_bit_for_bit():
-    # interpolation frames at w = 0 and 1 must be the plain samples of their seeds
-    a, b = np.random.default_rng(8).standard_normal((2, 300, 4)).astype(np.float32)
-    assert np.array_equal(slerp(a, b, 0.0), a) and np.array_equal(slerp(a, b, 1.0), b)
-    ta, tb = torch.from_numpy(a), torch.from_numpy(b)
-    assert torch.equal(slerp(ta, tb, 0.0), ta) and torch.equal(slerp(ta, tb, 1.0), tb)

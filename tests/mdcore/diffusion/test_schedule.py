@@ -94,7 +94,6 @@ def test_score_is_minus_eps_over_the_noise_std():
     abar = linear_alpha_bar()[t][:, None, None]
     score = schedule.eps_to_score(eps, t)
     np.testing.assert_allclose(score, -eps / np.sqrt(1 - abar), rtol=1e-12)
-    np.testing.assert_allclose(schedule.score_to_eps(score, t), eps, rtol=1e-12)
     torch_score = schedule.eps_to_score(torch.from_numpy(eps), torch.from_numpy(t))
     np.testing.assert_allclose(torch_score.numpy(), score, rtol=1e-14)
 
@@ -191,12 +190,13 @@ import importlib
 import numpy as np
 for name in {modules!r}:
     importlib.import_module(name)
-from mdcore.diffusion.loop import generate, initial_noise
+from mdcore.diffusion.loop import generate
 from mdcore.diffusion.schedule import NoiseSchedule
 from md_plugins.samplers.ddpm import DDPMSampler
 rng = np.random.default_rng(0)
 sampler = DDPMSampler(NoiseSchedule(num_timesteps=20))
-x = generate(lambda x, t: 0.1 * x, sampler, initial_noise((2, 5, 4), generator=rng),
+x_T = rng.standard_normal((2, 5, 4)).astype(np.float32)
+x = generate(lambda x, t: 0.1 * x, sampler, x_T,
              vertex_mask=np.array([1, 1, 0, 1, 1], bool), generator=rng)
 assert x.shape == (2, 5, 4) and x.dtype == np.float32 and np.isfinite(x).all()
 assert sys.modules["torch"] is None

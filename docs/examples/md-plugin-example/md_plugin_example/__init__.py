@@ -74,6 +74,9 @@ class TrailingDDIM(SamplerBase):
     step bookkeeping come from :class:`mdcore.diffusion.sampler.SamplerBase`.
     """
 
+    #: its step adds no noise, so md interpolate can use it
+    deterministic = True
+
     def _spaced(self, num_timesteps: int, n: int) -> np.ndarray:
         return np.round(num_timesteps - np.arange(n) * num_timesteps / n).astype(np.int64) - 1
 

@@ -1,0 +1,297 @@
+"""The one generation pipeline: seeds in, grid states and meshes out, torch-free.
+
+A :class:`Pipeline` is built from its components, passed in: a :class:`Predictor` (the
+denoiser: a torch network, :func:`mdcore.diffusion.torch_pipeline.from_run`, or an ONNX
+session, :meth:`md_exporters.runtime.OnnxModel.pipeline`), a sampler object, an extractor
+object and the grid. It owns what every verb shares: the seeds (sample i of a call starts
+from and draws from its own seed's stream, so it depends on its seed, sampler and steps
+alone), batching, the progress count, and conditioning (replacement for completion, slerped
+noise for interpolation). The arithmetic is :mod:`mdcore.diffusion.generation`'s, on the
+predictor's own arrays (torch tensors on its device, or numpy).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import Any, Protocol
+
+import numpy as np
+
+from mdcore.diffusion.arrays import Array, SampleStreams
+from mdcore.diffusion.config import SampleConfig
+from mdcore.diffusion.generation import grids_to_meshes, sample_grids, seeded_noise
+from mdcore.diffusion.interpolation import frame_noises, frame_weights
+from mdcore.diffusion.loop import check_free_last
+from mdcore.diffusion.sampler import Sampler, build_sampler
+from mdcore.diffusion.schedule import NoiseSchedule
+from mdcore.errors import FieldError
+from mdcore.geometry.mesh import Mesh
+from mdcore.geometry.tetgrid import TetGrid
+from mdcore.protocols import Extractor
+
+
+class Predictor(Protocol):
+    """The denoiser a pipeline calls, in its own kind of array."""
+
+    def __call__(self, x: Array, t: Array) -> Array:
+        """eps [B, V, 4] predicted from x [B, V, 4] float32 at labels t [B] int64."""
+        ...
+
+    def asarray(self, values: np.ndarray) -> Array:
+        """Host numpy values as the predictor's arrays (e.g. a tensor on its device)."""
+        ...
+
+    def numpy(self, values: Array) -> np.ndarray:
+        """The predictor's arrays back on the host, as numpy."""
+        ...
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Sample:
+    """One generated shape.
+
+    :ivar index: its position among the seeds of the call.
+    :ivar seed: the seed it started from (for an interpolation frame: the nearer end's).
+    :ivar x: [V, 4] float32 grid state, SDFs ±1.
+    :ivar mesh: its surface, numpy arrays, cleaned as the config says; empty without one.
+    :ivar seconds: its share of its batch's wall time.
+    :ivar weight: an interpolation frame's weight (0 at the first seed, 1 at the second).
+    """
+
+    index: int
+    seed: int
+    x: np.ndarray
+    mesh: Mesh
+    seconds: float
+    weight: float | None = None
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Condition:
+    """What every sample of a call is conditioned on by replacement (shape completion).
+
+    :ivar known: [V, 4] float32 grid state, read where ``mask`` holds.
+    :ivar mask: [V, 1] (whole vertices) or [V, 4] bool: the known entries.
+    :ivar free_last: the first pass's last steps leave the known entries free
+        (:func:`~mdcore.diffusion.loop.generate`); refinement holds what that pass left.
+    """
+
+    known: np.ndarray
+    mask: np.ndarray
+    free_last: int = 0
+
+
+class Pipeline:
+    """A denoiser set up to turn seeds into grid states and meshes.
+
+    :param predictor: the denoiser (see :class:`Predictor`).
+    :param sampler: the sampler object; the pipeline sets its steps to ``config.steps``.
+    :param extractor: the surface extractor, working on the predictor's arrays.
+    :param grid: the grid the denoiser was trained on.
+    :param deform_scale: lattice steps an offset of 1 moves a vertex (the run's).
+    :param config: steps, refinement, clean-up and batch; its ``sampler`` and ``options``
+        name the sampler object, for the logs.
+    :param about: where the samples come from (the run or export and its training step),
+        for the files a verb writes.
+    """
+
+    def __init__(
+        self,
+        predictor: Predictor,
+        sampler: Sampler,
+        extractor: Extractor,
+        grid: TetGrid,
+        *,
+        deform_scale: float,
+        config: SampleConfig,
+        about: Mapping[str, Any] | None = None,
+    ) -> None:
+        sampler.set_timesteps(config.steps)
+        self.predictor = predictor
+        self.sampler = sampler
+        self.extractor = extractor
+        self.grid = grid
+        self.deform_scale = deform_scale
+        self.config = config
+        self.about = dict(about or {})
+
+    @classmethod
+    def create(
+        cls,
+        predictor: Predictor,
+        grid: TetGrid,
+        schedule: NoiseSchedule,
+        *,
+        sampler: tuple[str, Callable[..., Sampler]],
+        extractor: Extractor,
+        deform_scale: float,
+        config: SampleConfig,
+        about: Mapping[str, Any] | None = None,
+    ) -> Pipeline:
+        """A pipeline whose sampler is built here: ``sampler`` is the chosen sampler's name
+        and factory, given ``config.options``; the config records the name."""
+        name, factory = sampler
+        return cls(
+            predictor,
+            build_sampler(name, factory, schedule, config.options),
+            extractor,
+            grid,
+            deform_scale=deform_scale,
+            config=dataclasses.replace(config, sampler=name),
+            about=about,
+        )
+
+    @property
+    def passes(self) -> int:
+        """Passes of the sampler per batch: two with refinement."""
+        return 2 if self.config.refine else 1
+
+    def total_steps(self, count: int) -> int:
+        """Denoiser calls (progress steps) of ``count`` samples."""
+        return -(-count // self.config.batch) * self.config.steps * self.passes
+
+    def check_condition(self, condition: Condition) -> None:
+        """:raises FieldError: the condition cannot apply to this pipeline's grid and steps
+        (a verb calls it before the work that makes the condition)."""
+        check_free_last(condition.free_last, self.config.steps)
+        if condition.known.shape != (self.grid.num_verts, 4):
+            raise FieldError(
+                "known",
+                list(condition.known.shape),
+                f"must be [V, 4] with V = {self.grid.num_verts}, the vertices of {self.grid.key}",
+            )
+
+    def generate(
+        self,
+        seeds: Sequence[int],
+        *,
+        condition: Condition | None = None,
+        on_step: Callable[[], Any] | None = None,
+    ) -> Iterator[Sample]:
+        """The samples of ``seeds``, in order, batch by batch as they finish.
+
+        :param condition: known entries every sample holds (shape completion).
+        :param on_step: called after every denoiser step (a progress bar's update).
+        :raises FieldError: at the call, before any work: a condition that cannot apply.
+        """
+        if condition is not None:
+            self.check_condition(condition)
+        return self._samples([int(seed) for seed in seeds], condition, on_step)
+
+    def _samples(
+        self,
+        seeds: list[int],
+        condition: Condition | None,
+        on_step: Callable[[], Any] | None,
+    ) -> Iterator[Sample]:
+        for start in range(0, len(seeds), self.config.batch):
+            batch = seeds[start : start + self.config.batch]
+            began = time.perf_counter()
+            x_T, x_R, streams = seeded_noise(batch, self.grid.num_verts)
+            states, meshes = self._finish(self._states(x_T, x_R, streams, condition, on_step))
+            seconds = (time.perf_counter() - began) / len(batch)
+            for i, seed in enumerate(batch):
+                yield Sample(start + i, seed, states[i], meshes[i], seconds)
+
+    def interpolate(
+        self, seeds: Sequence[int], frames: int, *, on_step: Callable[[], Any] | None = None
+    ) -> Iterator[Sample]:
+        """``frames`` shapes from the first seed's sample to the second's: each frame starts
+        from the slerp of the two seeds' noises (both passes') and draws from the nearer
+        end's stream, so the end frames are :meth:`generate`'s samples of the two seeds.
+
+        :raises FieldError: at the call, before any work: not two different seeds, fewer than
+            2 frames, or a sampler that adds noise at its steps (a frame must be a smooth
+            function of its noise: DDIM with eta 0 is).
+        """
+        if not getattr(self.sampler, "deterministic", False):
+            raise FieldError(
+                "sampler",
+                self.config.sampler,
+                "adds noise at its steps; interpolation needs a deterministic sampler "
+                "(ddim with eta 0)",
+            )
+        weights = frame_weights(seeds, frames)
+        return self._frames([int(seed) for seed in seeds], weights, on_step)
+
+    def _frames(
+        self, seeds: list[int], weights: np.ndarray, on_step: Callable[[], Any] | None
+    ) -> Iterator[Sample]:
+        nearer = [seeds[0] if w < 0.5 else seeds[1] for w in weights]
+        for start in range(0, len(weights), self.config.batch):
+            rows = slice(start, start + self.config.batch)
+            began = time.perf_counter()
+            x_T, x_R = frame_noises(seeds, weights[rows], self.grid.num_verts)
+            _, _, streams = seeded_noise(nearer[rows], self.grid.num_verts)
+            states, meshes = self._finish(self._states(x_T, x_R, streams, None, on_step))
+            seconds = (time.perf_counter() - began) / len(states)
+            for i, state in enumerate(states):
+                index = start + i
+                yield Sample(index, nearer[index], state, meshes[i], seconds, float(weights[index]))
+
+    def states(
+        self, seeds: Sequence[int], *, on_step: Callable[[], Any] | None = None
+    ) -> np.ndarray:
+        """The grid states [N, V, 4] (SDFs ±1) of ``seeds`` without their meshes: what
+        :meth:`generate` computes before extraction (:meth:`meshes` does the rest)."""
+        seeds = [int(seed) for seed in seeds]
+        parts = []
+        for start in range(0, len(seeds), self.config.batch):
+            x_T, x_R, streams = seeded_noise(
+                seeds[start : start + self.config.batch], self.grid.num_verts
+            )
+            parts.append(self.predictor.numpy(self._states(x_T, x_R, streams, None, on_step)))
+        return np.concatenate(parts)
+
+    def meshes(self, x: np.ndarray) -> list[Mesh]:
+        """The surfaces of grid states x [B, V, 4] (numpy), cleaned as the config says."""
+        return self._to_host(self._extract(self.predictor.asarray(x)))
+
+    def _extract(self, x: Array) -> list[Mesh]:
+        return grids_to_meshes(
+            self.grid,
+            x,
+            self.extractor.extract,
+            deform_scale=self.deform_scale,
+            cleanup=self.config.cleanup,
+        )
+
+    def _to_host(self, meshes: Sequence[Mesh]) -> list[Mesh]:
+        to_numpy = self.predictor.numpy
+        return [Mesh(to_numpy(mesh.verts), to_numpy(mesh.faces)) for mesh in meshes]
+
+    def _finish(self, x: Array) -> tuple[np.ndarray, list[Mesh]]:
+        """Grid states x [B, V, 4] (the predictor's arrays) on the host, and their meshes."""
+        return self.predictor.numpy(x), self._to_host(self._extract(x))
+
+    def _states(
+        self,
+        x_T: np.ndarray,
+        x_R: np.ndarray,
+        streams: SampleStreams,
+        condition: Condition | None,
+        on_step: Callable[[], Any] | None,
+    ) -> Array:
+        """Grid states [B, V, 4] (SDFs ±1, the predictor's arrays) from the noises x_T and
+        x_R [B, V, 4] of the two passes; every draw comes from ``streams``."""
+        asarray = self.predictor.asarray
+        held: dict[str, Any] = {}
+        if condition is not None:
+            # one row per sample: the replacement's forward noising draws per row
+            known = np.array(np.broadcast_to(condition.known, x_T.shape), dtype=np.float32)
+            held = {
+                "known": asarray(known),
+                "known_mask": asarray(condition.mask[None]),
+                "free_last": condition.free_last,
+            }
+        return sample_grids(
+            self.predictor,
+            self.sampler,
+            asarray(x_T),
+            refine_noise=asarray(x_R) if self.config.refine else None,
+            generator=streams,
+            progress=on_step,
+            **held,
+        )
