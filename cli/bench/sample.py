@@ -32,11 +32,15 @@ def _model(denoiser: str, preset: str, grid, device):
     return factory(grid, factory.config_class.preset(preset)).to(device).eval()
 
 
-def time_sampling(predictor, grid, sampler: str, steps: int, batch: int, device) -> list[float]:
+def time_sampling(
+    predictor, grid, sampler: str, steps: int, batch: int, device, refine: bool = False
+) -> list[float]:
     """Seconds of each step of one batch through the pipeline's loop (after a one-step
     warm-up), the device synchronised after every step (a step is a whole network call:
     the sync costs no overlap worth counting, and a slow step, such as a recompilation,
-    shows). The first step's time includes the batch's starting noise, drawn on the host."""
+    shows). The first step's time includes the batch's starting noise, drawn on the host;
+    with ``refine``, the second pass's steps follow the first's (each draws the
+    replacement's noise on the host, one stream a sample)."""
     ends = []
 
     def lap() -> None:
@@ -44,7 +48,7 @@ def time_sampling(predictor, grid, sampler: str, steps: int, batch: int, device)
         ends.append(time.perf_counter())
 
     def pipeline(steps: int) -> Pipeline:
-        config = SampleConfig(sampler=sampler, steps=steps, refine=False, batch=batch)
+        config = SampleConfig(sampler=sampler, steps=steps, refine=refine, batch=batch)
         return Pipeline.create(
             predictor,
             grid,
@@ -78,13 +82,22 @@ def time_sampling(predictor, grid, sampler: str, steps: int, batch: int, device)
 @click.option("--batch", default=4, show_default=True, type=click.IntRange(1))
 @click.option("--precision", type=click.Choice(PRECISIONS), default="fp32", show_default=True)
 @click.option("--compile", "compile_", is_flag=True, help="torch.compile the denoiser.")
+@click.option(
+    "--refine/--no-refine",
+    default=False,
+    show_default=True,
+    help="Time refinement's second pass too (as md sample runs by default).",
+)
 @device_option
-def command(res, denoiser, preset, samplers, steps, batch, precision, compile_, device) -> None:
+def command(
+    res, denoiser, preset, samplers, steps, batch, precision, compile_, refine, device
+) -> None:
     """Time the generation loop: seconds per batch and per shape, random weights.
 
     s/batch is the wall time of the whole loop, ms/step its median step; steady is the
     s/shape of a loop whose every step took the median, what it costs once warm (a compiled
-    denoiser that recompiles mid-loop shows as an s/shape above steady).
+    denoiser that recompiles mid-loop shows as an s/shape above steady). One pass, as
+    before refinement; --refine times both, as md sample runs them.
 
     \b
     Example:
@@ -113,14 +126,15 @@ def command(res, denoiser, preset, samplers, steps, batch, precision, compile_, 
                     "steps": str(n),
                     "batch": str(batch),
                     "precision": precision + (" compiled" if compile_ else ""),
+                    "passes": "2" if refine else "1",
                     "device": str(device),
                 }
             )
-            laps = time_sampling(predictor, grid, name, n, batch, device)
+            laps = time_sampling(predictor, grid, name, n, batch, device, refine)
             row.values["s/batch"] = sum(laps)
             row.values["s/shape"] = sum(laps) / batch
             row.values["ms/step"] = statistics.median(laps) * 1e3
-            row.values["steady"] = statistics.median(laps) * n / batch
+            row.values["steady"] = statistics.median(laps) * len(laps) / batch
             rows.append(row)
             bar.update()
     formats = {"s/batch": ".3f", "s/shape": ".3f", "ms/step": ".1f", "steady": ".3f"}

@@ -93,6 +93,12 @@ sample() {
   md bench sample --res 64 --preset paper --sampler ddim --steps 100 --batch 16 \
       --precision bf16 --device cuda
 }
+sample_refine() {  # both passes, as md sample runs them: the second draws its replacement
+                   # noise on the host, one numpy stream a sample
+  echo "## sample, with refinement"
+  md bench sample --res 64 --preset paper --sampler ddim --steps 100 --batch 16 \
+      --precision bf16 --refine --device cuda
+}
 compiled() {  # md bench VERB ARGS... --compile, its recompilations logged to $OUT/compile.log
   TORCH_LOGS=recompiles md bench "$@" --compile 2>>"${OUT:-/tmp}/compile.log"
   echo "recompilations so far: $(grep -c -i recompil "${OUT:-/tmp}/compile.log")"

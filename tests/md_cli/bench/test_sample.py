@@ -14,13 +14,14 @@ def test_bench_sample_prints_a_row_per_sampler():
     assert result.exit_code == 0, result.output
     header, *rows = [line.split() for line in result.stdout.strip().splitlines()]
     assert header[:4] == ["grid", "denoiser", "sampler", "steps"]
-    assert header[7:11] == ["s/batch", "s/shape", "ms/step", "steady"]
+    assert header[6:12] == ["passes", "device", "s/batch", "s/shape", "ms/step", "steady"]
     assert [(r[0], r[1], r[2], r[3]) for r in rows] == [
         ("bcc-8", "unet3d/tiny", "ddim", "2"),
         ("bcc-8", "unet3d/tiny", "ddpm", "3"),
     ]
     for row, steps in zip(rows, (2, 3), strict=True):
-        per_batch, per_shape, ms_step, steady = map(float, row[7:11])
+        assert row[6] == "1"
+        per_batch, per_shape, ms_step, steady = map(float, row[8:12])
         assert per_batch > 0 and abs(per_shape - per_batch / 2) <= 0.001
         assert abs(steady - ms_step * 1e-3 * steps / 2) <= 0.001 + 0.0005 * steps
 
@@ -34,6 +35,10 @@ def test_time_sampling_times_every_step():
     laps = time_sampling(TorchPredictor(model), grid, "ddim", 5, 2, torch.device("cpu"))
     # the warm-up's one call, then one lap per timed call
     assert len(calls) == 6 and len(laps) == 5 and all(lap > 0 for lap in laps)
+    calls.clear()
+    laps = time_sampling(TorchPredictor(model), grid, "ddim", 5, 2, torch.device("cpu"), True)
+    # with refinement: the warm-up's two passes of one step, then both passes' steps
+    assert len(calls) == 12 and len(laps) == 10 and all(lap > 0 for lap in laps)
 
 
 def test_bench_sample_needs_matching_steps():
