@@ -70,8 +70,8 @@ class GridRecord:
         ):
             raise RecordError(
                 f"grid record was fitted on {self.grid_key} ({self.sdf.shape[0]} vertices) but "
-                f"{grid.key} ({grid.num_verts} vertices) was asked for; pass --grid "
-                f"{self.grid} --res {self.resolution} or refit"
+                f"{grid.key} ({grid.num_verts} vertices) was asked for; use the grid "
+                f"{self.grid} at resolution {self.resolution}, or refit"
             )
 
 

@@ -114,8 +114,8 @@ def check_sheet_size(meshes: int, views: int, size: int) -> None:
     if height * width > MAX_SHEET_PIXELS:
         raise MdError(
             f"a sheet of {meshes} mesh(es) x {views} views of {size} px would be {width:,} x "
-            f"{height:,} px, over the {MAX_SHEET_PIXELS:,} pixels a sheet may have; lower "
-            "--size or --views, or render fewer meshes a sheet"
+            f"{height:,} px, over the {MAX_SHEET_PIXELS:,} pixels a sheet may have; lower the "
+            "size or the views, or render fewer meshes a sheet"
         )
 
 

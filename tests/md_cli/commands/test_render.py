@@ -109,7 +109,7 @@ def test_a_sheet_too_large_to_hold_is_refused_before_loading(tmp_path):
     assert result.exit_code == 1
     assert result.output.strip() == (
         "Error: a sheet of 3 mesh(es) x 64 views of 4096 px would be 262,404 x 12,304 px, over "
-        "the 150,000,000 pixels a sheet may have; lower --size or --views, or render fewer "
+        "the 150,000,000 pixels a sheet may have; lower the size or the views, or render fewer "
         "meshes a sheet"
     )
     largest = ["render", str(tmp_path / "m.obj"), "-o", str(tmp_path / "x.png"), "--size", "4096"]

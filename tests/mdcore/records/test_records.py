@@ -109,7 +109,9 @@ def test_record_of_another_grid_is_refused_with_the_fix():
     rec = GridRecord(torch.ones(grid.num_verts), torch.zeros(grid.num_verts, 3), "bcc", 8, 1.0)
     rec.check_grid(grid)
     other = get("grid", "bcc")(resolution=16)
-    with pytest.raises(RecordError, match=r"fitted on bcc-8 .* but bcc-16 .*--res 8"):
+    with pytest.raises(
+        RecordError, match=r"fitted on bcc-8 .* but bcc-16 .*grid bcc at resolution 8"
+    ):
         rec.check_grid(other)
 
 
