@@ -1,9 +1,14 @@
-"""The generation pipeline a verb samples with: a run folder's network, an ONNX export run by
-the torch-free runtime, or, given neither, the bundled chair model."""
+"""What the verbs that generate share: the pipeline they sample with (a run folder's network,
+an ONNX export run by the torch-free runtime, or, given neither, the bundled chair model) and
+what they say when Ctrl-C stops them."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+
+import click
 
 from md_cli.options import run_or_bundled
 from mdcore.diffusion.config import SampleConfig
@@ -39,3 +44,15 @@ def open_pipeline(
     from mdcore.diffusion.torch_pipeline import from_run
 
     return from_run(run, config, device=device, precision=precision, compile=compile, ema=ema)
+
+
+@contextmanager
+def say_how_many_are_whole(verb: str, written, total: int, out: Path, rest: str) -> Iterator[None]:
+    """On Ctrl-C in the block, say how many of the ``total`` shapes ``written`` (a
+    :class:`~mdcore.records.sample_set.SampleSet`) holds whole, and how to make the ``rest``."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        whole = len(written.earlier) + written.written
+        click.echo(f"{verb}: interrupted; {whole} of {total} are whole in {out}; {rest}", err=True)
+        raise

@@ -20,6 +20,7 @@ from mdcore.errors import MdError
 from mdcore.fit.config import ORBIT_ELEVATION_DEG, ORBIT_VIEWS, PRESETS
 
 LOG = "complete.jsonl"
+RERUN = "the same command with --overwrite starts again"
 
 
 @click.command("complete")
@@ -107,12 +108,13 @@ def command(
     from tqdm import tqdm
 
     from md_cli import components
-    from md_cli.pipelines import open_pipeline
+    from md_cli.pipelines import open_pipeline, say_how_many_are_whole
     from mdcore.diffusion.completion import complete, fit_to_view, write_view
     from mdcore.diffusion.loop import check_free_last
     from mdcore.fit.config import fit_config
     from mdcore.fit.depth_view import load_depth, render_view
     from mdcore.fit.view_camera import ViewCamera
+    from mdcore.folder_lock import hold
     from mdcore.geometry.mesh_io import load_mesh
     from mdcore.records.sample_set import SampleSet
     from mdcore.render.completion_sheet import completion_sheet
@@ -123,44 +125,51 @@ def command(
     config = sample_config(**sampling)
     check_free_last(free_last, config.steps)  # before the run loads
     pipeline = open_pipeline(run, config, device=device, precision=precision, ema=ema)
-    backend = components.renderer(renderer, device)
-    if mesh_file is not None:  # the view of the normalised mesh, saved for --depth/--camera
-        source = load_mesh(mesh_file)
-        orbit = ViewCamera.orbit(view_index or 0, size=size or 128)
-        view = render_view(source.to(device), orbit, backend)
-        write_view(view, out)
-        given = {"mesh": str(mesh_file), "view": view_index or 0}
-    else:
-        source, view = None, load_depth(depth, ViewCamera.load(camera))
-        given = {"depth": str(depth), "camera": str(camera)}
-    fit_settings = fit_config(fit_preset)
-    iters = fit_settings.iters_sdf + fit_settings.iters_offsets
-    with tqdm(total=iters, desc="fit view", unit="step") as bar:
-        fitted = fit_to_view(
-            pipeline,
-            view,
-            fit_settings,
-            extractor=components.extractor("auto", device),
-            renderer=backend,
-            device=device,
-            free_last=free_last,
-            on_step=bar.update,
+    with hold(out, "md complete"):
+        check_out_folder(out, LOG, overwrite)  # again: another md may have written since
+        backend = components.renderer(renderer, device)
+        if mesh_file is not None:  # the view of the normalised mesh, saved for --depth/--camera
+            source = load_mesh(mesh_file)
+            orbit = ViewCamera.orbit(view_index or 0, size=size or 128)
+            view = render_view(source.to(device), orbit, backend)
+            write_view(view, out)
+            given = {"mesh": str(mesh_file), "view": view_index or 0}
+        else:
+            source, view = None, load_depth(depth, ViewCamera.load(camera))
+            given = {"depth": str(depth), "camera": str(camera)}
+        fit_settings = fit_config(fit_preset)
+        iters = fit_settings.iters_sdf + fit_settings.iters_offsets
+        with tqdm(total=iters, desc="fit view", unit="step") as bar:
+            fitted = fit_to_view(
+                pipeline,
+                view,
+                fit_settings,
+                extractor=components.extractor("auto", device),
+                renderer=backend,
+                device=device,
+                free_last=free_last,
+                on_step=bar.update,
+            )
+        written = SampleSet(
+            out, LOG, grid=pipeline.grid, deform_scale=pipeline.deform_scale, fmt=fmt
         )
-    written = SampleSet(out, LOG, grid=pipeline.grid, deform_scale=pipeline.deform_scale, fmt=fmt)
-    with tqdm(total=pipeline.total_steps(count), desc="complete", unit="step") as bar:
-        done = complete(
-            pipeline,
-            fitted,
-            range(seed, seed + count),
-            written,
-            about={**pipeline.about, **given},
-            fit_about={"fit_preset": fit_preset},
-            source=source,
-            eval_points=eval_points,
-            on_step=bar.update,
-        )
-    write_png(out / "complete.png", completion_sheet(view, done.meshes, backend))
-    _report(done.fit, done.completions, mesh_file, out)
+        with (
+            say_how_many_are_whole("md complete", written, count + 1, out, RERUN),
+            tqdm(total=pipeline.total_steps(count), desc="complete", unit="step") as bar,
+        ):
+            done = complete(
+                pipeline,
+                fitted,
+                range(seed, seed + count),
+                written,
+                about={**pipeline.about, **given},
+                fit_about={"fit_preset": fit_preset},
+                source=source,
+                eval_points=eval_points,
+                on_step=bar.update,
+            )
+        write_png(out / "complete.png", completion_sheet(view, done.meshes, backend))
+        _report(done.fit, done.completions, mesh_file, out)
 
 
 def _check_inputs(mesh_file, view_index, size, depth, camera) -> None:

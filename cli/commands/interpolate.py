@@ -53,29 +53,46 @@ def command(run, out, seeds, frames, device, precision, fmt, ema, overwrite, **s
       md interpolate runs/chairs --seeds 1 2 --frames 8 --out lerp
       md interpolate runs/chairs --seeds 3 9 --frames 16 --steps 50 --device cuda -o lerp
     """
-    from tqdm import tqdm
-
-    from md_cli import components
     from md_cli.pipelines import open_pipeline
     from mdcore.diffusion.interpolation import frame_weights
-    from mdcore.fit.view_camera import ViewCamera
+    from mdcore.folder_lock import hold
     from mdcore.records.sample_set import SampleSet
-    from mdcore.render.png import write_png
-    from mdcore.render.sheets import camera_row
 
     check_out_folder(out, LOG, overwrite)
     frame_weights(seeds, frames)  # before the run loads
     config = sample_config(**sampling)
     pipeline = open_pipeline(run, config, device=device, precision=precision, ema=ema)
-    config = pipeline.config
-    # checked here, before the bar starts: the seeds, the frames, a deterministic sampler
-    result = pipeline.interpolate(seeds, frames, on_step=lambda: bar.update())
-    with tqdm(total=pipeline.total_steps(frames), desc="interpolate", unit="step") as bar:
+    pipeline.interpolate(seeds, frames)  # checks the sampler is deterministic, before any file
+    with hold(out, "md interpolate"):
+        check_out_folder(out, LOG, overwrite)  # again: another md may have written since
         written = SampleSet(
             out, LOG, grid=pipeline.grid, deform_scale=pipeline.deform_scale, fmt=fmt
         )
+        empty = _interpolate(written, pipeline, seeds, frames, device)
+    click.echo(f"{frames} frames ({empty} empty) between seeds {seeds[0]} and {seeds[1]} -> {out}")
+
+
+def _interpolate(written, pipeline, seeds, frames: int, device) -> int:
+    """Write the frames as they come, then strip.png; on Ctrl-C, say how many are whole.
+
+    :returns: how many frames came out empty."""
+    from tqdm import tqdm
+
+    from md_cli import components
+    from md_cli.pipelines import say_how_many_are_whole
+    from mdcore.fit.view_camera import ViewCamera
+    from mdcore.render.png import write_png
+    from mdcore.render.sheets import camera_row
+
+    config, out = pipeline.config, written.out
+    with (
+        say_how_many_are_whole(
+            "md interpolate", written, frames, out, "the same command with --overwrite starts again"
+        ),
+        tqdm(total=pipeline.total_steps(frames), desc="interpolate", unit="step") as bar,
+    ):
         meshes = []
-        for frame in result:
+        for frame in pipeline.interpolate(seeds, frames, on_step=bar.update):
             settings = {"seeds": list(seeds), "weight": frame.weight, "steps": config.steps}
             line = {
                 "frame": frame.index,
@@ -90,5 +107,4 @@ def command(run, out, seeds, frames, device, precision, fmt, ema, overwrite, **s
     camera = ViewCamera.orbit(STRIP_VIEW).cameras()
     backend = components.renderer("auto", device)
     write_png(out / "strip.png", camera_row(meshes, camera, STRIP_TILE, backend))
-    empty = sum(mesh.is_empty for mesh in meshes)
-    click.echo(f"{frames} frames ({empty} empty) between seeds {seeds[0]} and {seeds[1]} -> {out}")
+    return sum(mesh.is_empty for mesh in meshes)

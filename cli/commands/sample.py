@@ -15,9 +15,12 @@ from md_cli.options import (
     sample_config,
     sampling_options,
 )
+from mdcore.errors import MdError
 
 #: the log of a sample set, one line per sample
 LOG = "samples.jsonl"
+#: the samples preview.png shows
+PREVIEW_MESHES = 8
 
 
 @click.command("sample")
@@ -27,6 +30,9 @@ LOG = "samples.jsonl"
 @sampling_options()
 @click.option("--seed", default=0, show_default=True, type=SEED)
 @generating_options
+@click.option(
+    "--resume", is_flag=True, help="Continue the sample set in --out with the seeds it lacks."
+)
 @click.option("--preview/--no-preview", default=True, show_default=True)
 @click.option(
     "--compile/--no-compile",
@@ -37,16 +43,29 @@ LOG = "samples.jsonl"
     "and many samples).",
 )
 def command(
-    run, out, count, seed, device, precision, fmt, ema, preview, compile_, overwrite, **sampling
+    run,
+    out,
+    count,
+    seed,
+    device,
+    precision,
+    fmt,
+    ema,
+    resume,
+    preview,
+    compile_,
+    overwrite,
+    **sampling,
 ) -> None:
     """Sample N shapes from a trained RUN (a folder md train wrote, or a model.onnx that md
     export wrote); without RUN, from the bundled chair model (docs/model-card.md).
 
     Writes OUT/sample_XXXX.<format> (one mesh per sample), OUT/sample_XXXX.safetensors (the
     grid state, readable by md extract), OUT/preview.png and OUT/samples.jsonl (seed,
-    sampler, steps, faces, seconds per sample). Sample i starts from seed SEED + i and
-    depends on its seed, sampler and steps alone (not on --batch): the same seed gives the
-    same files on the same device.
+    sampler, steps, faces, seconds per sample), each sample as soon as it is done. Sample i
+    starts from seed SEED + i and depends on its seed, sampler and steps alone (not on
+    --batch): the same seed gives the same files on the same device. Ctrl-C keeps the
+    finished samples; --resume (same SEED, sampler and steps) makes the ones OUT lacks.
 
     A RUN ending in .onnx is sampled by the torch-free runtime (numpy + onnxruntime on the
     CPU, the model.json beside it read for grid and schedule); with a deterministic sampler
@@ -59,52 +78,105 @@ def command(
       md sample runs/chairs --n 16 --out samples
       md sample runs/chairs --n 64 --sampler ddpm --steps 1000 --batch 32 --device cuda -o s
       md sample runs/chairs --n 512 --batch 16 --device cuda --precision bf16 --compile -o s
+      md sample runs/chairs --n 512 --batch 16 --device cuda --resume -o s
       md sample chairs.onnx --n 4 --steps 50 --out samples
     """
     from tqdm import tqdm
 
-    from md_cli.pipelines import open_pipeline
+    from md_cli.pipelines import open_pipeline, say_how_many_are_whole
+    from mdcore.folder_lock import hold
     from mdcore.records.sample_set import SampleSet
 
-    check_out_folder(out, LOG, overwrite)
+    if resume and overwrite:
+        raise MdError("--resume continues OUT and --overwrite replaces it; give one of them")
+    check_out_folder(out, LOG, overwrite or resume)
     config = sample_config(**sampling)
     pipeline = open_pipeline(
         run, config, device=device, precision=precision, compile=compile_, ema=ema
     )  # a RUN that is not one fails before the bar
-    if compile_:
-        click.echo(COMPILE_NOTE)
     config = pipeline.config
-    written = SampleSet(out, LOG, grid=pipeline.grid, deform_scale=pipeline.deform_scale, fmt=fmt)
     settings = {"sampler": config.sampler, "steps": config.steps}
-    shown, empty = [], []  # the preview's meshes, the samples with no surface
-    with tqdm(total=pipeline.total_steps(count), desc="sample", unit="step") as bar:
-        for s in pipeline.generate(range(seed, seed + count), on_step=bar.update):
-            written.write(
-                f"sample_{s.index:04d}",
-                s.x,
-                s.mesh,
-                record={**pipeline.about, "seed": s.seed, **settings},
-                line={
-                    "index": s.index,
-                    "seed": s.seed,
-                    **settings,
-                    "refine": config.refine,
-                    "seconds": round(s.seconds, 4),
-                },
-            )
-            if s.mesh.is_empty:
-                empty.append(s)
-            elif len(shown) < 8:
-                shown.append(s.mesh)
-    if preview and shown:
-        from md_cli import components
-        from mdcore.render.sheets import render_sheet
-
-        backend = components.renderer("auto", device)
-        render_sheet(shown, out / "preview.png", backend, views=4, size=160)
-    for s in empty:
-        click.echo(f"sample {s.index} (seed {s.seed}) came out empty: no surface", err=True)
-    seconds = sum(line["seconds"] for line in written.lines) / count
+    with hold(out, "md sample"):
+        check_out_folder(out, LOG, overwrite or resume)  # again: another md may have written
+        written = SampleSet(
+            out, LOG, grid=pipeline.grid, deform_scale=pipeline.deform_scale, fmt=fmt, resume=resume
+        )
+        seeds = _missing(out, written.earlier, seed, count, {**settings, "refine": config.refine})
+        if compile_ and seeds:
+            click.echo(COMPILE_NOTE)
+        shown, empty = {}, [line for line in written.earlier if line["mesh"] is None]
+        with (
+            say_how_many_are_whole(
+                "md sample", written, count, out, "the same command with --resume makes the rest"
+            ),
+            tqdm(total=pipeline.total_steps(len(seeds)), desc="sample", unit="step") as bar,
+        ):
+            for s in pipeline.generate(seeds, on_step=bar.update):
+                index = s.seed - seed
+                line = written.write(
+                    f"sample_{index:04d}",
+                    s.x,
+                    s.mesh,
+                    record={**pipeline.about, "seed": s.seed, **settings},
+                    line={
+                        "index": index,
+                        "seed": s.seed,
+                        **settings,
+                        "refine": config.refine,
+                        "seconds": round(s.seconds, 4),
+                    },
+                )
+                if s.mesh.is_empty:
+                    empty.append(line)
+                elif len(shown) < PREVIEW_MESHES:
+                    shown[index] = s.mesh
+        written.close()
+        if preview:
+            _preview(out, written.earlier, shown, device)
+    for line in sorted(empty, key=lambda line: line["index"]):
+        click.echo(
+            f"sample {line['index']} (seed {line['seed']}) came out empty: no surface", err=True
+        )
+    total = len(written.earlier) + written.written
+    earlier = f" ({len(written.earlier)} from an earlier run)" if written.earlier else ""
     click.echo(
-        f"{count - len(empty)} meshes, {len(empty)} empty, {seconds:.2f} s per sample -> {out}"
+        f"{total - len(empty)} meshes, {len(empty)} empty, "
+        f"{written.seconds / max(written.written, 1):.2f} s per sample{earlier} -> {out}"
+    )
+
+
+def _missing(out: Path, earlier: list[dict], seed: int, count: int, settings: dict) -> list[int]:
+    """The seeds of SEED .. SEED + N - 1 that OUT's earlier samples lack.
+
+    :raises MdError: an earlier sample was made with other settings or another --seed."""
+    for line in earlier:
+        other = {key: line.get(key) for key in settings if line.get(key) != settings[key]}
+        if other or line.get("seed") != seed + line["index"]:
+            made = ", ".join(f"{key} {line.get(key)}" for key in (*settings, "seed"))
+            raise MdError(
+                f"--resume: {out} holds sample {line['index']} of {made}; resume with those "
+                "settings and its --seed, or give --overwrite to start again"
+            )
+    done = {line["seed"] for line in earlier}
+    return [s for s in range(seed, seed + count) if s not in done]
+
+
+def _preview(out: Path, earlier: list[dict], shown: dict, device) -> None:
+    """OUT/preview.png: the first samples with a surface, 4 views each, this run's from
+    memory and an earlier run's from their files."""
+    from md_cli import components
+    from mdcore.geometry.mesh_io import load_mesh
+    from mdcore.render.sheets import render_sheet
+
+    first = sorted(
+        [
+            *((line["index"], line["mesh"]) for line in earlier if line["mesh"]),
+            *((index, None) for index in shown),
+        ]
+    )[:PREVIEW_MESHES]
+    if not first:
+        return
+    meshes = [shown.get(i) or load_mesh(out / name, normalize=False) for i, name in first]
+    render_sheet(
+        meshes, out / "preview.png", components.renderer("auto", device), views=4, size=160
     )

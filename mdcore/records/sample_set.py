@@ -20,6 +20,7 @@ from mdcore.atomic import atomic_write_text, ensure_folder, write_error
 from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.mesh_io import save_mesh
 from mdcore.geometry.tetgrid import TetGrid
+from mdcore.records.manifest import json_object
 from mdcore.records.record import GridRecord, save_record
 
 
@@ -27,21 +28,55 @@ class SampleSet:
     """Writes the shapes of one run of a verb into ``out``.
 
     :param out: the folder (made if missing).
-    :param log: the log's file name in ``out`` (``samples.jsonl``); it starts empty.
+    :param log: the log's file name in ``out`` (``samples.jsonl``); it starts empty, or with
+        ``resume`` it keeps the lines of earlier runs whose files are whole (:attr:`earlier`).
     :param grid: the grid the states are on, and ``deform_scale`` their offsets' scale.
     :param fmt: the mesh files' format: ``obj``, ``ply`` or ``glb``.
     """
 
     def __init__(
-        self, out: str | Path, log: str, *, grid: TetGrid, deform_scale: float, fmt: str = "obj"
+        self,
+        out: str | Path,
+        log: str,
+        *,
+        grid: TetGrid,
+        deform_scale: float,
+        fmt: str = "obj",
+        resume: bool = False,
     ) -> None:
         self.out = ensure_folder(out)
         self.log = self.out / log
         self.grid = grid
         self.deform_scale = deform_scale
         self.fmt = fmt
-        self.lines: list[dict[str, Any]] = []
-        atomic_write_text(self.log, "")
+        #: the lines of earlier runs kept on ``resume``: shapes whose files are whole
+        self.earlier = self._whole_lines() if resume else []
+        #: lines written by this run, and the sum of their ``seconds``
+        self.written = 0
+        self.seconds = 0.0
+        self._last_index = max((line["index"] for line in self.earlier), default=-1)
+        self._in_order = True
+        atomic_write_text(self.log, "".join(_text(line) for line in self.earlier))
+
+    def _whole_lines(self) -> list[dict[str, Any]]:
+        """The log's lines that name whole files: a line cut by a kill, or one whose record
+        or mesh is gone, is dropped (its shape is made again)."""
+        if not self.log.is_file():
+            return []
+        kept = []
+        for text in self.log.read_text(encoding="utf-8", errors="replace").splitlines():
+            line = json_object(text)
+            if line is None or not isinstance(line.get("index"), int):
+                continue
+            record, mesh = line.get("record"), line.get("mesh")
+            if not self._is_file(record) or not (mesh is None or self._is_file(mesh)):
+                continue
+            kept.append(line)
+        return kept
+
+    def _is_file(self, name: Any) -> bool:
+        """Whether ``name`` is a file of the folder (a plain name, never a path out of it)."""
+        return isinstance(name, str) and Path(name).name == name and (self.out / name).is_file()
 
     def write(
         self,
@@ -85,9 +120,26 @@ class SampleSet:
         """One log line, on disk before the next shape starts."""
         try:
             with self.log.open("a", encoding="utf-8") as log:
-                log.write(json.dumps(line, sort_keys=True) + "\n")
+                log.write(_text(line))
                 log.flush()
                 os.fsync(log.fileno())
         except OSError as exc:
             raise write_error(self.log, exc) from None
-        self.lines.append(line)
+        self.written += 1
+        self.seconds += float(line.get("seconds", 0.0))
+        index = line.get("index")
+        if isinstance(index, int):
+            self._in_order = self._in_order and index > self._last_index
+            self._last_index = max(self._last_index, index)
+
+    def close(self) -> None:
+        """Leave the log in index order (a resumed run may have filled a gap)."""
+        if self._in_order:
+            return
+        lines = [json_object(text) for text in self.log.read_text(encoding="utf-8").splitlines()]
+        lines.sort(key=lambda line: line["index"])
+        atomic_write_text(self.log, "".join(_text(line) for line in lines))
+
+
+def _text(line: Mapping[str, Any]) -> str:
+    return json.dumps(line, sort_keys=True) + "\n"

@@ -168,3 +168,91 @@ def test_compile_wraps_the_network_once_and_says_so(cli, tiny_unet_run, tmp_path
     for name in ("sample_0000.obj", "sample_0001.obj"):
         compiled_mesh = (tmp_path / "compiled" / name).read_bytes()
         assert compiled_mesh == (tmp_path / "plain" / name).read_bytes()
+
+
+def interrupt_at_batch(monkeypatch, stop: int) -> None:
+    """Ctrl-C as batch ``stop`` (0-based) finishes its denoising: the batches before are whole."""
+    from mdcore.diffusion.pipeline import Pipeline
+
+    finish = Pipeline._finish
+    batches = []
+
+    def finish_or_stop(self, x):
+        batches.append(len(x))
+        if len(batches) > stop:
+            raise KeyboardInterrupt
+        return finish(self, x)
+
+    monkeypatch.setattr(Pipeline, "_finish", finish_or_stop)
+
+
+def lines_of(out):
+    lines = [json.loads(line) for line in (out / "samples.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in line.items() if k != "seconds"} for line in lines]
+
+
+def test_ctrl_c_keeps_the_finished_samples_and_resume_makes_the_rest(
+    cli, tiny_unet_run, tmp_path, monkeypatch
+):
+    common = ["--n", "5", "--batch", "2", "--steps", "3", "--seed", "4", "--no-preview"]
+    sample(cli, tiny_unet_run, tmp_path / "whole", *common)
+    with monkeypatch.context() as patch:
+        interrupt_at_batch(patch, 2)
+        args = ["sample", str(tiny_unet_run), "--out", str(tmp_path / "cut"), "--device", "cpu"]
+        result = CliRunner().invoke(cli, [*args, *common])
+    assert result.exit_code == 130
+    assert "md sample: interrupted; 4 of 5 are whole in" in result.output
+    assert [line["index"] for line in lines_of(tmp_path / "cut")] == [0, 1, 2, 3]
+    assert not list((tmp_path / "cut").glob("sample_0004.*"))
+    resumed = sample(cli, tiny_unet_run, tmp_path / "cut", *common, "--resume")
+    assert "(4 from an earlier run)" in resumed.output
+    assert lines_of(tmp_path / "cut") == lines_of(tmp_path / "whole")
+    names = sorted(p.name for p in (tmp_path / "whole").glob("sample_*"))
+    assert len(names) == 10 and names == sorted(p.name for p in (tmp_path / "cut").glob("sample_*"))
+    for name in names:  # a sample depends on its seed alone: the resumed ones are the same files
+        assert (tmp_path / "cut" / name).read_bytes() == (tmp_path / "whole" / name).read_bytes()
+
+
+def test_resume_remakes_a_sample_whose_files_or_line_a_kill_cut(cli, tiny_unet_run, tmp_path):
+    common = ["--n", "3", "--batch", "3", "--steps", "2", "--no-preview"]
+    sample(cli, tiny_unet_run, tmp_path, *common)
+    log = tmp_path / "samples.jsonl"
+    first, second, third = log.read_text().splitlines()
+    log.write_text(f"{first}\n{third}\n{second[:25]}")  # out of order, the last line cut
+    (tmp_path / "sample_0000.safetensors").unlink()
+    before = (tmp_path / "sample_0002.obj").read_bytes()
+    result = sample(cli, tiny_unet_run, tmp_path, *common, "--resume")
+    assert "(1 from an earlier run)" in result.output  # sample 2: its line and files are whole
+    assert [line["index"] for line in lines_of(tmp_path)] == [0, 1, 2]
+    assert (tmp_path / "sample_0000.safetensors").is_file()
+    assert (tmp_path / "sample_0002.obj").read_bytes() == before
+
+
+def test_resume_with_other_settings_or_seeds_is_one_line(cli, tiny_unet_run, tmp_path):
+    sample(cli, tiny_unet_run, tmp_path, "--n", "2", "--steps", "2", "--no-preview")
+    for args, made in (
+        (["--steps", "3"], "sampler ddim, steps 2, refine True, seed 0"),
+        (["--steps", "2", "--seed", "7"], "sampler ddim, steps 2, refine True, seed 0"),
+    ):
+        result = CliRunner().invoke(
+            cli, ["sample", str(tiny_unet_run), "-o", str(tmp_path), "--resume", "--n", "2", *args]
+        )
+        assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1
+        assert f"--resume: {tmp_path} holds sample 0 of {made}" in result.output
+
+
+def test_a_second_writer_into_one_out_is_refused_naming_the_first(cli, tiny_unet_run, tmp_path):
+    import os
+
+    from mdcore.folder_lock import hold
+
+    with hold(tmp_path / "out", "md sample"):  # what a running md sample holds
+        result = CliRunner().invoke(
+            cli, ["sample", str(tiny_unet_run), "-o", str(tmp_path / "out"), "--n", "1"]
+        )
+    assert result.exit_code == 1
+    assert result.output == (
+        f"Error: {tmp_path / 'out'} is being written by another md (pid {os.getpid()}, md "
+        "sample); wait for it to end, or give another folder\n"
+    )
+    assert not (tmp_path / "out" / "samples.jsonl").exists()
