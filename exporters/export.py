@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from md_exporters.runtime import FORMAT_VERSION, onnxruntime_errors
+from md_exporters.model_json import FORMAT_VERSION, fields_sha256
+from md_exporters.runtime import onnxruntime_errors
 from mdcore import __version__
 from mdcore.atomic import atomic_write, atomic_write_text
 from mdcore.errors import MdError, one_line
@@ -119,7 +120,7 @@ def model_json_path(onnx_path: str | Path) -> Path:
 def _model_json(checkpoint, out: Path, *, ema: bool, dtype: str, opset: int, parity) -> dict:
     config = checkpoint.config
     grid = checkpoint.grid
-    return {
+    meta = {
         "format_version": FORMAT_VERSION,
         "md_version": __version__,
         "grid": {"name": grid.name, "resolution": grid.resolution},
@@ -133,6 +134,7 @@ def _model_json(checkpoint, out: Path, *, ema: bool, dtype: str, opset: int, par
         "sha256": sha256_of(out),
         "parity": [{"batch": p.batch, "max_rel_error": p.max_rel_error} for p in parity],
     }
+    return {**meta, "fields_sha256": fields_sha256(meta)}
 
 
 def _require_parity(parity: Sequence[Parity], dtype: str) -> None:

@@ -13,13 +13,16 @@ Embedding it::
     pipeline = OnnxModel.load("model.onnx", threads=4).pipeline(SampleConfig(steps=50))
     samples = list(pipeline.generate(range(4)))  # sample i from seed i; .mesh, .x (numpy)
     write_meshes(samples, "out")  # out/sample_0000.obj ...
+
+What it checks (docs/deploy.md): at load, model.json against its schema, its own
+``fields_sha256`` and the .onnx's sha256, and the graph's declared inputs against model.json's
+grid; at every call, the network's output for its shape and for NaN or infinite values.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from collections.abc import Iterable, Sequence
@@ -29,25 +32,51 @@ from typing import Any
 
 import numpy as np
 
+from md_exporters.model_json import ExportedGrid, ModelFileError, ModelJson, read_model_json
 from mdcore import registry as mdcore_registry
 from mdcore.diffusion.config import MAX_SEED, SampleConfig
 from mdcore.diffusion.pipeline import Pipeline, Sample
+from mdcore.diffusion.sampler import Sampler, build_sampler
 from mdcore.diffusion.schedule import NoiseSchedule
-from mdcore.errors import FieldError, MdError
+from mdcore.errors import FieldError, MdError, one_line
 from mdcore.geometry.marching_tets_numpy import NumpyMarchingTets
 from mdcore.geometry.tetgrid import TetGrid
-from mdcore.records.manifest import sha256_of
-
-#: the model.json format this runtime reads
-FORMAT_VERSION = 1
-
-
-class ModelFileError(MdError):
-    """A model file the runtime cannot use, named with the fix."""
 
 
 class InputError(MdError):
     """Arrays or options the model cannot take."""
+
+
+class ModelOutputError(MdError):
+    """A network output the sampler cannot use: not eps [B, V, 4], or NaN or infinite values.
+
+    :ivar path: the model file.
+    :ivar problem: what was wrong, e.g. ``NaN (504 of 504 values of eps)``.
+    :ivar timestep: the label t of the (first) refused row.
+    :ivar step: ``(i, n)``: the call was step i of the sampler's n, where known.
+    """
+
+    def __init__(
+        self, path: Path, problem: str, timestep: int, step: tuple[int, int] | None = None
+    ) -> None:
+        at = f"timestep {timestep}"
+        if step is not None:
+            at = f"step {step[0]} of {step[1]} ({at})"
+        super().__init__(
+            f"{path}: the network returned {problem} at {at}; "
+            "its weights or the export are broken: check that md sample samples the run, and "
+            "export it again with md export"
+        )
+        self.path, self.problem, self.timestep, self.step = path, problem, timestep, step
+
+    def at_step(self, timesteps: Sequence[int]) -> ModelOutputError:
+        """The same error naming the step of ``timesteps`` (a sampler's, descending) whose
+        label it is; itself if none is."""
+        labels = [int(label) for label in timesteps]
+        if self.timestep not in labels:
+            return self
+        step = (labels.index(self.timestep) + 1, len(labels))
+        return ModelOutputError(self.path, self.problem, self.timestep, step)
 
 
 def onnxruntime_errors() -> tuple[type[Exception], ...]:
@@ -60,36 +89,57 @@ def onnxruntime_errors() -> tuple[type[Exception], ...]:
     return tuple(getattr(state, name) for name in names if hasattr(state, name))
 
 
-def read_model_json(onnx_path: Path) -> dict[str, Any]:
-    """model.json beside ``onnx_path``, checked: present, this format, matching sha256."""
-    meta_path = onnx_path.with_suffix(".json")
-    if not onnx_path.is_file():
-        raise ModelFileError(f"{onnx_path}: no such model file")
-    if not meta_path.is_file():
+def check_graph(session: Any, onnx_path: Path, grid: ExportedGrid, num_verts: int) -> None:
+    """The graph's declared inputs and output against md's contract (x [B, V, 4] float32,
+    t [B] int64 -> eps float32) and V against model.json's grid of ``num_verts`` vertices.
+
+    :raises ModelFileError: one line naming both files and, for V, both counts."""
+    inputs = {arg.name: arg for arg in session.get_inputs()}
+    outputs = {arg.name: arg for arg in session.get_outputs()}
+    x, t, eps = inputs.get("x"), inputs.get("t"), outputs.get("eps")
+    if x is None or t is None or eps is None or len(inputs) != 2:
         raise ModelFileError(
-            f"{onnx_path} has no {meta_path.name} beside it; md export writes both, copy them "
-            "together"
+            f"{onnx_path}: not an md denoiser: it takes {', '.join(inputs)} and returns "
+            f"{', '.join(outputs)}, where md's takes x and t and returns eps; export it with "
+            "md export"
         )
-    try:
-        meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ModelFileError(f"{meta_path}: not JSON ({exc})") from None
-    if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
-        found = meta.get("format_version") if isinstance(meta, dict) else None
+    kinds = (x.type, t.type, eps.type) == ("tensor(float)", "tensor(int64)", "tensor(float)")
+    ranks = len(x.shape) == 3 and len(t.shape) == 1
+    if not (kinds and ranks and _fixed(x.shape[2]) in (4, None)):
         raise ModelFileError(
-            f"{meta_path}: format version {found!r}, but this runtime reads version "
-            f"{FORMAT_VERSION}; re-export with this md (md export RUN -o {onnx_path.name})"
+            f"{onnx_path}: not an md denoiser: it takes x {x.type} {x.shape} and t {t.type} "
+            f"{t.shape}, where md's takes x float32 [B, V, 4] and t int64 [B]; export it with "
+            "md export"
         )
-    for key in ("grid", "schedule", "sha256", "deform_scale"):
-        if key not in meta:
-            raise ModelFileError(f"{meta_path}: missing {key!r}; re-export the model")
-    actual = sha256_of(onnx_path)
-    if actual != meta["sha256"]:
+    declared = _fixed(x.shape[1])
+    if declared is not None and declared != num_verts:
         raise ModelFileError(
-            f"{onnx_path}: sha256 {actual[:12]}... does not match {meta_path.name} "
-            f"({meta['sha256'][:12]}...); the model file was changed or belongs to another export"
+            f"{onnx_path} takes x [B, {declared}, 4], a grid of {declared:,} vertices, but "
+            f"{onnx_path.with_suffix('.json')} says grid {grid.key}, which has {num_verts:,}; "
+            "the two files come from different exports: copy the .onnx and .json of one export "
+            "together, or export the run again"
         )
-    return meta
+
+
+def _fixed(dim: int | str | None) -> int | None:
+    """A declared dimension's size; None for a symbolic one (onnxruntime gives its name or
+    None)."""
+    return dim if isinstance(dim, int) else None
+
+
+def check_output(path: Path, eps: np.ndarray, x_shape: tuple[int, ...], t: np.ndarray) -> None:
+    """:raises ModelOutputError: ``eps`` is not of ``x_shape`` or holds NaN or infinite
+    values; named by the label t of the first refused row."""
+    if eps.shape != x_shape:
+        problem = f"eps {list(eps.shape)} for x {list(x_shape)}"
+        raise ModelOutputError(path, problem, int(t[0]))
+    finite = np.isfinite(eps)
+    if not finite.all():
+        bad = ~finite
+        row = int(np.flatnonzero(bad.reshape(len(eps), -1).any(axis=1))[0])
+        kind = "NaN" if np.isnan(eps).any() else "infinite values"
+        problem = f"{kind} ({int(bad.sum()):,} of {eps.size:,} values of eps)"
+        raise ModelOutputError(path, problem, int(t[row]))
 
 
 @dataclass(eq=False)
@@ -99,40 +149,31 @@ class OnnxModel:
 
     path: Path
     session: Any
-    meta: dict[str, Any]
+    meta: ModelJson
     grid: TetGrid
     schedule: NoiseSchedule
     registry: Any = field(repr=False)
 
     @classmethod
     def load(cls, path: str | Path, *, threads: int | None = None) -> OnnxModel:
-        import onnxruntime as ort
+        """The export ``path`` with its model.json, checked (:func:`read_model_json`,
+        :func:`check_graph`) before the grid is built.
 
+        :raises ModelFileError: naming the file and the fix."""
         path = Path(path)
         meta = read_model_json(path)
         registry = mdcore_registry.default()  # the built-ins register without torch
-        grid_meta = meta["grid"]
-        grid = registry.get("grid", grid_meta["name"])(resolution=int(grid_meta["resolution"]))
-        options = ort.SessionOptions()
-        if threads is not None:
-            options.intra_op_num_threads = threads
-        # Idle workers sleep instead of spinning: on a 2-core machine shared with other work
-        # (the app, numpy between denoiser calls) spinning took ~10% of a call's time away.
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        try:
-            session = ort.InferenceSession(
-                str(path), sess_options=options, providers=["CPUExecutionProvider"]
-            )
-        except onnxruntime_errors() as exc:
-            raise ModelFileError(
-                f"{path}: onnxruntime cannot load it ({' '.join(str(exc).split())[:200]}); "
-                "re-export it with md export"
-            ) from None
-        schedule = NoiseSchedule.from_dict(meta["schedule"], path.with_suffix(".json"))
-        return cls(path, session, meta, grid, schedule, registry)
+        factory, num_verts = _grid_factory(registry, meta.grid, path.with_suffix(".json"))
+        session = _session(path, threads)
+        check_graph(session, path, meta.grid, num_verts)
+        grid = factory(resolution=meta.grid.resolution)
+        return cls(path, session, meta, grid, meta.schedule, registry)
 
     def __call__(self, x: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """The denoiser: x [B, V, 4] float32, t [B] int64 -> eps [B, V, 4] float32."""
+        """The denoiser: x [B, V, 4] float32, t [B] int64 -> eps [B, V, 4] float32.
+
+        :raises InputError: x or t of another shape.
+        :raises ModelOutputError: eps is not [B, V, 4] or holds NaN or infinite values."""
         x, t = np.asarray(x), np.asarray(t)
         expected = (self.grid.num_verts, 4)
         if x.ndim != 3 or tuple(x.shape[1:]) != expected or t.shape != (x.shape[0],):
@@ -140,8 +181,16 @@ class OnnxModel:
                 f"the model takes x [B, {expected[0]}, 4] and t [B]; got x {list(x.shape)} "
                 f"and t {list(t.shape)}"
             )
-        x = np.ascontiguousarray(x, dtype=np.float32)
-        return self.session.run(["eps"], {"x": x, "t": t.astype(np.int64)})[0]
+        x, t = np.ascontiguousarray(x, dtype=np.float32), t.astype(np.int64)
+        try:
+            eps = self.session.run(["eps"], {"x": x, "t": t})[0]
+        except onnxruntime_errors() as exc:
+            raise ModelFileError(
+                f"{self.path}: onnxruntime cannot run it on x {list(x.shape)} "
+                f"({one_line(exc)}); export the run again with md export"
+            ) from None
+        check_output(self.path, eps, x.shape, t)
+        return eps
 
     def asarray(self, values: np.ndarray) -> np.ndarray:
         return values
@@ -151,23 +200,83 @@ class OnnxModel:
 
     def pipeline(self, config: SampleConfig | None = None) -> Pipeline:
         """The generation pipeline of this export: the sampler ``config`` names (``auto``:
-        the registered samplers' first choice) and marching tets in numpy, on the CPU."""
+        the registered samplers' first choice) and marching tets in numpy, on the CPU. A
+        refused network output names the sampler step it came at."""
         config = config or SampleConfig()
         name = self.registry.pick("sampler", config.sampler, "cpu")
-        return Pipeline.create(
-            self,
+        factory = self.registry.get("sampler", name)
+        sampler = build_sampler(name, factory, self.schedule, config.options)
+        return Pipeline(
+            _StepNaming(self, sampler),
+            sampler,
+            NumpyMarchingTets(),
             self.grid,
-            self.schedule,
-            sampler=(name, self.registry.get("sampler", name)),
-            extractor=NumpyMarchingTets(),
-            deform_scale=float(self.meta["deform_scale"]),
-            config=config,
-            about={"run": str(self.path), "step": self.meta["step"]},
+            deform_scale=self.meta.deform_scale,
+            config=dataclasses.replace(config, sampler=name),
+            about={"run": str(self.path), "step": self.meta.step},
         )
 
 
+def _grid_factory(registry: Any, grid: ExportedGrid, meta_path: Path) -> tuple[Any, int]:
+    """The factory of model.json's grid and the grid's vertex count, counted without building
+    it where the factory can (bcc can): a hostile model.json must not build a huge grid
+    before the graph's V refutes it.
+
+    :raises ModelFileError: an unknown grid, or a resolution it refuses."""
+    try:
+        factory = registry.get("grid", grid.name)
+        count = getattr(factory, "num_verts", None)
+        if count is None:
+            return factory, factory(resolution=grid.resolution).num_verts
+        return factory, int(count(grid.resolution))
+    except MdError as exc:
+        raise ModelFileError(f"{meta_path}: grid: {exc}") from None
+
+
+def _session(path: Path, threads: int | None) -> Any:
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    if threads is not None:
+        options.intra_op_num_threads = threads
+    # Idle workers sleep instead of spinning: on a 2-core machine shared with other work
+    # (the app, numpy between denoiser calls) spinning took ~10% of a call's time away.
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    try:
+        return ort.InferenceSession(
+            str(path), sess_options=options, providers=["CPUExecutionProvider"]
+        )
+    except onnxruntime_errors() as exc:
+        raise ModelFileError(
+            f"{path}: onnxruntime cannot load it ({' '.join(str(exc).split())[:200]}); "
+            "re-export it with md export"
+        ) from None
+
+
+@dataclass(frozen=True, eq=False)
+class _StepNaming:
+    """The model as its pipeline calls it: a refused output also names the sampler step of
+    its timestep (a pipeline's labels are the sampler's, one per step)."""
+
+    model: OnnxModel
+    sampler: Sampler
+
+    def __call__(self, x: np.ndarray, t: np.ndarray) -> np.ndarray:
+        try:
+            return self.model(x, t)
+        except ModelOutputError as exc:
+            raise exc.at_step(self.sampler.timesteps.tolist()) from None
+
+    def asarray(self, values: np.ndarray) -> np.ndarray:
+        return values
+
+    def numpy(self, values: np.ndarray) -> np.ndarray:
+        return np.asarray(values)
+
+
 def write_meshes(samples: Iterable[Sample], out: str | Path, fmt: str = "obj") -> list[Path]:
-    """Write each sample's mesh, unless empty, as ``out/sample_XXXX.<fmt>`` (its index)."""
+    """Write each sample's mesh, unless empty, as ``out/sample_XXXX.<fmt>`` (its index), as
+    ``samples`` yields it."""
     from mdcore.geometry.mesh_io import save_mesh
 
     check_out(out)
@@ -265,10 +374,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         pipeline = OnnxModel.load(args.model, threads=args.threads).pipeline(config)
         with tqdm(total=pipeline.total_steps(args.n), desc="sample", unit="step") as bar:
-            samples = list(
-                pipeline.generate(range(args.seed, args.seed + args.n), on_step=bar.update)
-            )
-        written = write_meshes(samples, args.out, args.format)
+            # each mesh written as its batch finishes: nothing held grows with --n
+            samples = pipeline.generate(range(args.seed, args.seed + args.n), on_step=bar.update)
+            written = write_meshes(samples, args.out, args.format)
     except FieldError as exc:
         flag = "--" + exc.field.replace("_", "-")
         known = flag in parser._option_string_actions
@@ -277,7 +385,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except MdError as exc:
         print(f"Error: {exc}", file=sys.stderr)
         return 1
-    empty = len(samples) - len(written)
+    empty = args.n - len(written)
     print(
         f"{len(written)} meshes ({empty} empty) in {time.perf_counter() - began:.1f} s "
         f"-> {args.out}"

@@ -12,7 +12,7 @@ import torch
 
 from md_exporters import export as export_module
 from md_exporters.export import ExportError, Parity, export_onnx
-from md_exporters.runtime import FORMAT_VERSION
+from md_exporters.model_json import FORMAT_VERSION
 from mdcore.records.manifest import sha256_of
 from mdcore.train.checkpoint import load_checkpoint, read_config
 from tests.conftest import run_md

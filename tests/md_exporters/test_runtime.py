@@ -15,7 +15,8 @@ import trimesh
 from click.testing import CliRunner
 
 from md_cli.main import build_cli
-from md_exporters.runtime import FORMAT_VERSION, InputError, ModelFileError, OnnxModel
+from md_exporters.model_json import FORMAT_VERSION, ModelFileError
+from md_exporters.runtime import InputError, OnnxModel
 from tests.conftest import modules_after
 
 NO_TORCH = Path(__file__).with_name("no_torch.py")
