@@ -29,7 +29,7 @@ def procedural_meshes(family: str, n: int, seed: int) -> list[Mesh]:
 
 def _fit_all(fitter, meshes, config: FitConfig, batch: int, device, bar, points: int):
     """Fit ``meshes`` in batches: (seconds per shape, [chamfer], [unfitted], [quality])."""
-    steps = config.iters_sdf + config.iters_offsets
+    steps = config.iters
     chamfers, unfitted, qualities = [], [], []
     seconds = 0.0
     for start in range(0, len(meshes), batch):
@@ -134,7 +134,7 @@ def command(
                     cd, cd0 = statistics.median(cds), statistics.median(cd0s)
                     nc = statistics.median(q.normal_consistency for q in quality)
                     f = statistics.median(q.f_score for q in quality)
-                    total = config.iters_sdf + config.iters_offsets
+                    total = config.iters
                     lines.append(
                         (
                             tet_grid.key,

@@ -109,37 +109,37 @@ def command(
 
     from md_cli import components
     from md_cli.pipelines import open_pipeline, say_how_many_are_whole
-    from mdcore.diffusion.completion import complete, fit_to_view, write_view
+    from mdcore.diffusion.completion import complete, fit_to_view, take_view
     from mdcore.diffusion.loop import check_free_last
     from mdcore.fit.config import fit_config
-    from mdcore.fit.depth_view import load_depth, render_view
-    from mdcore.fit.view_camera import ViewCamera
     from mdcore.folder_lock import hold
-    from mdcore.geometry.mesh_io import load_mesh
     from mdcore.records.sample_set import SampleSet
-    from mdcore.render.completion_sheet import completion_sheet
+    from mdcore.render.completion_sheet import TILE, completion_sheet
     from mdcore.render.png import write_png
+    from mdcore.render.sheets import check_tile_count, check_view_size
 
     check_out_folder(out, LOG, overwrite)
     _check_inputs(mesh_file, view_index, size, depth, camera)
+    check_view_size("size", size or 128)  # the sizes asked for, before anything is allocated
+    check_tile_count("count", count, across=3, size=TILE, extra=1, sheet="complete.png")
     config = sample_config(**sampling)
     check_free_last(free_last, config.steps)  # before the run loads
     pipeline = open_pipeline(run, config, device=device, precision=precision, ema=ema)
     with hold(out, "md complete"):
         check_out_folder(out, LOG, overwrite)  # again: another md may have written since
         backend = components.renderer(renderer, device)
-        if mesh_file is not None:  # the view of the normalised mesh, saved for --depth/--camera
-            source = load_mesh(mesh_file)
-            orbit = ViewCamera.orbit(view_index or 0, size=size or 128)
-            view = render_view(source.to(device), orbit, backend)
-            write_view(view, out)
-            given = {"mesh": str(mesh_file), "view": view_index or 0}
-        else:
-            source, view = None, load_depth(depth, ViewCamera.load(camera))
-            given = {"depth": str(depth), "camera": str(camera)}
+        source, view, given = take_view(
+            out,
+            backend,
+            device,
+            mesh=mesh_file,
+            view=view_index or 0,
+            size=size or 128,
+            depth=depth,
+            camera=camera,
+        )
         fit_settings = fit_config(fit_preset)
-        iters = fit_settings.iters_sdf + fit_settings.iters_offsets
-        with tqdm(total=iters, desc="fit view", unit="step") as bar:
+        with tqdm(total=fit_settings.iters, desc="fit view", unit="step") as bar:
             fitted = fit_to_view(
                 pipeline,
                 view,

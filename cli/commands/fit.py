@@ -81,8 +81,10 @@ def command(
     # imported here: torch and trimesh, which md --help need not wait for
     from mdcore.fit.dataset import FitInterrupted, FitStopped, Shard, check_same_grid, find_sources
     from mdcore.fit.fitter import Fitter
+    from mdcore.render.sheets import check_view_size
 
     config = fit_config(preset, iters=iters, **{"init": init, **settings})
+    check_view_size("image_size", config.image_size)  # the views it renders, before any fit
     take = Shard.parse(shard or _default_shard())
     sources = find_sources(inputs)
     grid_name = registry.pick("grid", grid, device)

@@ -57,8 +57,11 @@ def command(run, out, seeds, frames, device, precision, fmt, ema, overwrite, **s
     from mdcore.diffusion.interpolation import frame_weights
     from mdcore.folder_lock import hold
     from mdcore.records.sample_set import SampleSet
+    from mdcore.render.sheets import check_tile_count
 
     check_out_folder(out, LOG, overwrite)
+    # strip.png shows every frame: refused before a weight per frame is laid out
+    check_tile_count("frames", frames, across=1, size=STRIP_TILE, columns=True, sheet="strip.png")
     frame_weights(seeds, frames)  # before the run loads
     config = sample_config(**sampling)
     pipeline = open_pipeline(run, config, device=device, precision=precision, ema=ema)

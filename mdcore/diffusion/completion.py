@@ -93,11 +93,35 @@ def fit_to_view(
     return ViewFit(condition, mesh)
 
 
-def write_view(view: DepthView, out: Path) -> None:
-    """``out/camera.json`` and ``out/depth.npy``: the view as ``md complete --camera`` and
-    ``--depth`` read it back."""
-    atomic_write_text(out / "camera.json", view.camera.to_json())
-    atomic_write_npy(out / "depth.npy", view.saved_depth())
+def take_view(
+    out: Path,
+    renderer: Renderer,
+    device: torch.device | str = "cpu",
+    *,
+    mesh: Path | None = None,
+    view: int = 0,
+    size: int = 128,
+    depth: Path | None = None,
+    camera: Path | None = None,
+) -> tuple[Mesh | None, DepthView, dict[str, Any]]:
+    """The view a completion holds: view ``view`` of ``size`` px of the ``mesh`` file
+    (normalised as md fit normalises; written as ``out/camera.json`` and ``out/depth.npy``,
+    which ``depth`` and ``camera`` take back), or the ``depth`` image of the ``camera`` file.
+
+    :returns: the source mesh (None for a depth image), the view, and what was given (for
+        the records)."""
+    from mdcore.fit.depth_view import load_depth, render_view
+    from mdcore.fit.view_camera import ViewCamera
+    from mdcore.geometry.mesh_io import load_mesh
+
+    if mesh is None:
+        given = {"depth": str(depth), "camera": str(camera)}
+        return None, load_depth(depth, ViewCamera.load(camera)), given
+    source = load_mesh(mesh)
+    taken = render_view(source.to(device), ViewCamera.orbit(view, size=size), renderer)
+    atomic_write_text(out / "camera.json", taken.camera.to_json())
+    atomic_write_npy(out / "depth.npy", taken.saved_depth())
+    return source, taken, {"mesh": str(mesh), "view": view}
 
 
 def scores(mesh: Mesh, source: Mesh | None, points: int) -> dict[str, float | None]:

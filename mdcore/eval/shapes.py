@@ -22,6 +22,8 @@ from mdcore.geometry.surface_points import sample_surface_faces
 
 #: what a folder's shapes may be: the meshes md reads, and point clouds saved by numpy.save
 SHAPE_SUFFIXES: tuple[str, ...] = (*READ_FORMATS, ".npy")
+#: the first bytes of every .npy file
+NPY_MAGIC = b"\x93NUMPY"
 
 
 def bounding_box_frame(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -110,6 +112,13 @@ def _mesh_points(path: Path, points: int, generator: torch.Generator) -> torch.T
 
 
 def _cloud_points(path: Path, points: int, generator: torch.Generator) -> torch.Tensor:
+    with path.open("rb") as file:
+        start = file.read(len(NPY_MAGIC))
+    if start != NPY_MAGIC:  # numpy would take it for a pickle and say that
+        raise MdError(
+            f"{path}: not a readable .npy file: it lacks the header numpy.save writes "
+            "(binary garbage, or another format renamed .npy)"
+        )
     try:
         array = np.load(path, allow_pickle=False)
     except Exception as exc:  # numpy raises ValueError, OSError, EOFError, ... by cause

@@ -89,6 +89,11 @@ class FitConfig(StrictConfig):
                     bound = "above 0" if f.name in _POSITIVE else "0 or more"
                     raise FieldError(f.name, value, f"must be {bound}")
 
+    @property
+    def iters(self) -> int:
+        """Optimisation steps of both passes."""
+        return self.iters_sdf + self.iters_offsets
+
     def normal_weight(self, resolution: int) -> float:
         """``w_normal`` at grid resolution R: scaled by (R/64)^2 below R=64."""
         return self.w_normal * min(1.0, (resolution / NORMAL_RESOLUTION) ** 2)
@@ -112,7 +117,7 @@ def fit_config(preset: str = "default", *, iters: int | None = None, **overrides
         raise FieldError("preset", preset, f"use one of {', '.join(PRESETS)}")
     config = replace(PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None})
     if iters is not None:
-        first = round(iters * config.iters_sdf / (config.iters_sdf + config.iters_offsets))
+        first = round(iters * config.iters_sdf / config.iters)
         config = replace(config, iters_sdf=first, iters_offsets=iters - first)
     return config
 

@@ -309,7 +309,7 @@ class _Run:
             digests.append(digest)
         if not ready:
             return
-        step_share = len(ready) / max(1, config.iters_sdf + config.iters_offsets)
+        step_share = len(ready) / max(1, config.iters)
         try:
             results = self.fitter.fit(targets, on_step=partial(self.advance, step_share))
         except (MdError, RuntimeError) as exc:

@@ -17,6 +17,7 @@ from mdcore.config import StrictConfig
 from mdcore.errors import FieldError
 from mdcore.fit.config import ORBIT_ELEVATION_DEG, ORBIT_VIEWS, FitConfig
 from mdcore.render.cameras import DEFAULT_FAR, DEFAULT_NEAR, Cameras, look_at, orbit_cameras
+from mdcore.render.sheets import MAX_VIEW_PIXELS
 
 #: world units per step of a PNG depth image unless camera.json says otherwise
 DEPTH_UNIT = 0.001
@@ -61,6 +62,12 @@ class ViewCamera(StrictConfig):
             raise FieldError("eye", self.eye, "must not be the target point")
         if min(self.size) < 1:
             raise FieldError("size", self.size, "must be at least 1 pixel each way")
+        if self.size[0] * self.size[1] > MAX_VIEW_PIXELS:
+            raise FieldError(
+                "size",
+                self.size,
+                f"over the {MAX_VIEW_PIXELS:,} pixels md renders and fits a view at",
+            )
 
     @classmethod
     def orbit(

@@ -6,6 +6,7 @@ Every reader problem becomes a :class:`~mdcore.errors.MeshError` whose one-line 
 
 from __future__ import annotations
 
+import codecs
 import os
 from pathlib import Path
 
@@ -27,6 +28,14 @@ READ_FORMATS: dict[str, str] = {
 }
 #: suffix -> trimesh file type, for writing
 WRITE_FORMATS: dict[str, str] = {".obj": "obj", ".ply": "ply", ".glb": "glb"}
+
+#: suffixes whose files trimesh decodes as text; bytes that are not UTF-8 send it to an
+#: optional package (charset_normalizer), so md checks the text itself first
+TEXT_FORMATS = frozenset({".obj", ".off", ".gltf"})
+#: the fixed part of a binary STL: an 80-byte header and a uint32 triangle count
+STL_HEADER = 84
+#: bytes per triangle of a binary STL
+STL_TRIANGLE = 50
 
 #: longest side of a normalised mesh: it sits in [-0.45, 0.45]^3, inside the [-0.5, 0.5]^3 grid
 EXTENT = 0.9
@@ -91,11 +100,22 @@ def load_trimesh(path: str | os.PathLike) -> trimesh.Trimesh:
     if path.stat().st_size == 0:
         raise MeshError(f"{path}: empty file (0 bytes)")
 
+    if suffix in TEXT_FORMATS or (suffix == ".stl" and not _is_binary_stl(path)):
+        _check_text(path, suffix)
     file_type = READ_FORMATS[suffix]
     options = {"skip_materials": True} if file_type == "obj" else {}
     try:
         loaded = trimesh.load(str(path), file_type=file_type, process=False, **options)
-    except Exception as exc:  # trimesh raises anything from IndexError to ModuleNotFoundError
+    except UnicodeError:  # text that must be UTF-8 (a PLY header, a GLB's JSON) is not
+        raise MeshError(f"{path}: {_not_text(suffix, 'text in it')}") from None
+    except ImportError as exc:
+        if exc.name == "charset_normalizer":  # trimesh's decoder for text that is not UTF-8
+            raise MeshError(f"{path}: {_not_text(suffix, 'text in it')}") from None
+        raise MeshError(
+            f"{path}: cannot read this {suffix} file: it needs the optional package "
+            f"{exc.name or one_line(exc)}, which is not installed"
+        ) from None
+    except Exception as exc:  # trimesh raises anything from IndexError to KeyError
         raise MeshError(f"{path}: corrupt or unparseable {suffix} file ({one_line(exc)})") from None
 
     if isinstance(loaded, trimesh.Trimesh):
@@ -112,6 +132,45 @@ def load_trimesh(path: str | os.PathLike) -> trimesh.Trimesh:
     _check_arrays(path, verts, faces)
     # merge by position only: UV seams and material splits otherwise cut the surface open
     return trimesh.Trimesh(vertices=verts, faces=faces, process=True)
+
+
+def _not_text(suffix: str, what: str) -> str:
+    """Why a file whose ``what`` must be UTF-8 text is not a readable mesh of ``suffix``."""
+    return (
+        f"not a readable {suffix} file: {what} is not UTF-8, so it holds binary garbage or "
+        "text in another encoding (save it as UTF-8)"
+    )
+
+
+def _is_binary_stl(path: Path) -> bool:
+    """Whether ``path`` has the size its binary-STL triangle count declares (trimesh's own
+    test: what fails it is read as ASCII STL)."""
+    size = path.stat().st_size
+    if size < STL_HEADER:
+        return False
+    with path.open("rb") as file:
+        file.seek(STL_HEADER - 4)
+        count = int.from_bytes(file.read(4), "little")
+    return size == STL_HEADER + STL_TRIANGLE * count
+
+
+def _check_text(path: Path, suffix: str, chunk: int = 2**20) -> None:
+    """:raises MeshError: ``path`` is not UTF-8 text (read a chunk at a time, so a large
+    file is never held twice)."""
+    decoder = codecs.getincrementaldecoder("utf-8")()
+    offset = 0  # of the chunk's first byte; the decoder may hold a few bytes before it
+    with path.open("rb") as file:
+        while True:
+            data = file.read(chunk)
+            held = len(decoder.getstate()[0])
+            try:
+                decoder.decode(data, final=not data)
+            except UnicodeDecodeError as exc:
+                where = f"byte {offset - held + exc.start:,}"
+                raise MeshError(f"{path}: {_not_text(suffix, where)}") from None
+            if not data:
+                return
+            offset += len(data)
 
 
 def _check_arrays(path: Path, verts: np.ndarray, faces: np.ndarray) -> None:

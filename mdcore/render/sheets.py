@@ -10,7 +10,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from mdcore.errors import MdError
+from mdcore.errors import FieldError, MdError
 from mdcore.geometry.mesh import Mesh
 from mdcore.render.backend import Renderer
 from mdcore.render.cameras import DEFAULT_FOV_DEG, Cameras, Size, image_size, orbit_cameras
@@ -26,6 +26,15 @@ RENDER_CHUNK_PIXELS = 2**23
 #: 1.8 GB
 MAX_SHEET_PIXELS = 150_000_000
 SHEET_PAD = 4
+#: bytes a sheet's pixel takes while it is laid out: its tiles, the tiles stacked and the
+#: float32 sheet (measured: 35 B for camera_row's strips of 300 and 1,000 tiles)
+SHEET_BYTES_PER_PIXEL = 36
+#: the most pixels of one view md renders and fits to (md complete's view): 4096 x 4096,
+#: md render's largest view
+MAX_VIEW_PIXELS = 4096**2
+#: bytes a pixel of such a view takes on the CPU (measured: 140 B to render it, 190-270 B
+#: for the one-view fit at 1024 and 2048 px)
+VIEW_BYTES_PER_PIXEL = 300
 
 
 def contact_sheet(
@@ -117,6 +126,66 @@ def check_sheet_size(meshes: int, views: int, size: int) -> None:
             f"{height:,} px, over the {MAX_SHEET_PIXELS:,} pixels a sheet may have; lower the "
             "size or the views, or render fewer meshes a sheet"
         )
+
+
+def sheet_shape(rows: int, cols: int, size: int) -> tuple[int, int]:
+    """(height, width) in pixels of :func:`contact_sheet` of ``rows`` x ``cols`` tiles of
+    ``size`` px."""
+    return rows * size + (rows + 1) * SHEET_PAD, cols * size + (cols + 1) * SHEET_PAD
+
+
+def check_tile_count(
+    field: str,
+    count: int,
+    *,
+    across: int,
+    size: int,
+    extra: int = 0,
+    columns: bool = False,
+    sheet: str = "the sheet",
+) -> None:
+    """Check, before the work whose results a sheet shows, that it can be laid out: ``count``
+    (+ ``extra``) rows of ``across`` tiles of ``size`` px, or with ``columns`` that many
+    columns of ``across`` tiles (one row for a strip).
+
+    :param field: what asked for ``count`` (an interpolation's ``frames``), for the error.
+    :param sheet: the picture, for the error (``strip.png``).
+    :raises FieldError: the sheet would be over :data:`MAX_SHEET_PIXELS`; the message says
+        its size, the memory it would take and the most ``count`` that fits.
+    """
+    height, width = sheet_shape(count + extra, across, size)
+    if height * width <= MAX_SHEET_PIXELS:
+        return
+    fitting = (MAX_SHEET_PIXELS // width - SHEET_PAD) // (size + SHEET_PAD) - extra
+    shown = (height, width) if columns else (width, height)
+    raise FieldError(
+        field,
+        count,
+        f"{sheet} would be {shown[0]:,} x {shown[1]:,} px and take about "
+        f"{_gigabytes(height * width * SHEET_BYTES_PER_PIXEL)} to lay out, over the "
+        f"{MAX_SHEET_PIXELS:,} pixels a sheet may have; at most {max(fitting, 0):,}",
+    )
+
+
+def check_view_size(field: str, size: int) -> None:
+    """Check, before anything is rendered, a square view of ``size`` px (md complete's).
+
+    :raises FieldError: over :data:`MAX_VIEW_PIXELS`; the message says the memory it would
+        take."""
+    pixels = size * size
+    if pixels > MAX_VIEW_PIXELS:
+        raise FieldError(
+            field,
+            size,
+            f"a view of {size:,} x {size:,} px would take about "
+            f"{_gigabytes(pixels * VIEW_BYTES_PER_PIXEL)} to render and fit to (about "
+            f"{VIEW_BYTES_PER_PIXEL} bytes a pixel), over the {MAX_VIEW_PIXELS:,} pixels a view "
+            f"may have; give {math.isqrt(MAX_VIEW_PIXELS)} or less",
+        )
+
+
+def _gigabytes(count: int) -> str:
+    return f"{count / 1e9:,.1f} GB"
 
 
 def render_sheet(

@@ -130,3 +130,33 @@ def test_a_depth_of_the_wrong_size_or_a_camera_missing_fields_is_one_line(
 def test_bad_arguments_are_one_line(cli, tmp_path, args, message):
     result = CliRunner().invoke(cli, ["complete", str(tmp_path), "--out", str(tmp_path), *args])
     one_line_error(result, message)
+
+
+@pytest.mark.parametrize(
+    ("args", "line"),
+    [
+        (
+            ("--size", "100000"),
+            "Error: --size 100000: a view of 100,000 x 100,000 px would take about 3,000.0 GB to "
+            "render and fit to (about 300 bytes a pixel), over the 16,777,216 pixels a view may "
+            "have; give 4096 or less\n",
+        ),
+        (
+            ("--n", "100000"),
+            "Error: --n 100000: complete.png would be 784 x 26,000,264 px and take about 733.8 GB "
+            "to lay out, over the 150,000,000 pixels a sheet may have; at most 734\n",
+        ),
+    ],
+)
+def test_sizes_beyond_what_md_can_hold_are_one_line_before_any_work(cli, tmp_path, args, line):
+    """--size 100000 would render a 10^10-pixel view; --n 100000 lay out a sheet of 100,001
+    rows after all the work. Both are refused before the run loads (tmp_path is no run: that
+    error would come next) and before anything is written."""
+    out = tmp_path / "o"
+    given = ["complete", str(tmp_path), "--out", str(out), "--mesh", "m.obj"]
+    result = CliRunner().invoke(cli, [*given, *args])
+    assert result.exit_code == 1 and result.output == line
+    assert not out.exists()
+    for fits in (("--size", "4096"), ("--n", "734")):
+        result = CliRunner().invoke(cli, [*given, *fits])
+        assert result.exit_code == 1 and fits[0] not in result.output, result.output

@@ -109,3 +109,20 @@ def test_the_emd_choices_are_the_ones_evaluate_takes():
     from mdcore.eval.emd import EMD_METHODS
 
     assert eval_command.EMD_METHODS == EMD_METHODS
+
+
+def test_garbage_named_as_a_mesh_or_cloud_is_one_line_naming_the_file(md, mesh_folders, tmp_path):
+    """The issue's probe: md eval on 3,000 random bytes named .obj reported
+    "ModuleNotFoundError: charset_normalizer" as the cause."""
+    _, ref = mesh_folders
+    garbage = np.random.default_rng(49).bytes(3000)
+    for name, problem in (
+        ("bad.obj", "not a readable .obj file: byte 2 is not UTF-8, so it holds binary garbage"),
+        ("bad.npy", "not a readable .npy file: it lacks the header numpy.save writes"),
+    ):
+        folder = tmp_path / name.replace(".", "_")
+        folder.mkdir()
+        (folder / name).write_bytes(garbage)
+        errors = _error_lines(md("eval", folder, ref, "--points", "64"))
+        assert len(errors) == 1 and errors[0].startswith(f"Error: {folder / name}: {problem}")
+        assert "charset_normalizer" not in errors[0] and "pickle" not in errors[0]

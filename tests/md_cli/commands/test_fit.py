@@ -226,6 +226,7 @@ def test_out_that_is_a_file_is_refused_before_any_work(cli, tmp_path):
         (["--set", "deform_scale=0"], "Error: deform_scale=0.0: must be above 0"),
         (["--set", "w_depth=nan"], "Error: w_depth=nan: must be a finite number"),
         (["--set", "sdf_reg=0.1,-1"], "Error: sdf_reg=(0.1, -1.0): must be 0 or more"),
+        (["--set", "image_size=100000"], "Error: image_size=100000: a view of 100,000 x 100,000"),
     ],
 )
 def test_bad_options_are_one_line(cli, tmp_path, args, error):

@@ -85,3 +85,22 @@ def test_seeds_that_are_not_two_different_ones_are_one_line(cli, tmp_path, seeds
     out = tmp_path / "o"
     result = invoke(cli, "interpolate", str(tmp_path), "--seeds", *seeds, "-o", str(out), code=1)
     assert result.output == error and not out.exists()
+
+
+def test_frames_beyond_what_strip_png_can_hold_are_one_line_before_any_work(cli, tmp_path):
+    """The issue's probe: --frames 100000000 grew to 22.7 GB and was OOM-killed. The strip
+    shows every frame, so its size bounds the frames, checked before a weight per frame is
+    laid out and before the run loads (tmp_path is no run: that error would come next)."""
+    out = tmp_path / "o"
+    result = invoke(
+        cli, "interpolate", str(tmp_path), "--frames", "100000000", "-o", str(out), code=1
+    )
+    assert result.output == (
+        "Error: --frames 100000000: strip.png would be 16,400,000,004 x 168 px and take about "
+        "99,187.2 GB to lay out, over the 150,000,000 pixels a sheet may have; at most 5,444\n"
+    )
+    assert not out.exists()
+    fits = invoke(cli, "interpolate", str(tmp_path), "--frames", "5444", "-o", str(out), code=1)
+    assert "--frames" not in fits.output and "strip.png" not in fits.output
+    beyond = invoke(cli, "interpolate", str(tmp_path), "--frames", "5445", "-o", str(out), code=1)
+    assert beyond.output.startswith("Error: --frames 5445: strip.png would be 892,984 x 168 px")

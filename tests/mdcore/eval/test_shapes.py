@@ -103,3 +103,16 @@ def test_shape_errors_name_the_file(tmp_path):
     points_only.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
     with pytest.raises(MdError, match=r"points\.obj: .*(no faces|zero faces|point cloud)"):
         load_shapes([points_only], 64)
+
+
+def test_a_file_that_is_no_npy_is_not_taken_for_a_pickle(tmp_path):
+    """numpy reads any file without the .npy header as a pickle, and says the file holds
+    pickled data: random bytes are not that."""
+    path = tmp_path / "garbage.npy"
+    path.write_bytes(np.random.default_rng(49).bytes(3000))
+    with pytest.raises(MdError) as caught:
+        load_shapes([path], 8)
+    assert str(caught.value) == (
+        f"{path}: not a readable .npy file: it lacks the header numpy.save writes (binary "
+        "garbage, or another format renamed .npy)"
+    )

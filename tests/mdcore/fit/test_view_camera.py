@@ -65,6 +65,10 @@ def test_camera_json_is_the_fields_in_order_indented_by_two():
         ({**ViewCamera.orbit(0).__dict__, "near": 5, "far": 2}, r"far=2.0: must be above near"),
         ({**ViewCamera.orbit(0).__dict__, "near": 0}, r"near=0.0: must be above 0"),
         ({**ViewCamera.orbit(0).__dict__, "depth_unit": -1}, r"depth_unit=-1.0: must be above 0"),
+        (
+            {**ViewCamera.orbit(0).__dict__, "size": [100_000, 100_000]},
+            r"size=\(100000, 100000\): over the 16,777,216 pixels md renders and fits a view at",
+        ),
         ([1, 2], "the camera file must be an object"),
     ],
 )

@@ -208,3 +208,118 @@ def test_gltf_with_a_missing_buffer_is_a_mesh_error(tmp_path: Path) -> None:
         side.unlink()
     with pytest.raises(MeshError, match=r"box\.gltf: corrupt or unparseable \.gltf file"):
         load_trimesh(path)
+
+
+#: bytes of no mesh format (3,000 of them, as the issue's probe used; not a binary STL's size)
+GARBAGE = np.random.default_rng(49).bytes(3000)
+
+
+def _first_bad_byte(data: bytes) -> int:
+    try:
+        data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        return exc.start
+    raise AssertionError("the bytes are UTF-8")
+
+
+def _not_utf8(path: Path, where: str) -> str:
+    return (
+        f"{path}: not a readable {path.suffix} file: {where} is not UTF-8, so it holds binary "
+        "garbage or text in another encoding (save it as UTF-8)"
+    )
+
+
+class _Detector:
+    """charset_normalizer as trimesh calls it: a guess of the encoding of any bytes."""
+
+    @staticmethod
+    def detect(data: bytes) -> dict:
+        return {"encoding": "cp1252", "confidence": 0.5}
+
+
+@pytest.fixture(params=["missing", "installed"])
+def text_decoder(request, monkeypatch):
+    """trimesh's optional decoder for text that is not UTF-8: absent (as in md's install)
+    or present."""
+    import sys
+
+    monkeypatch.setitem(
+        sys.modules, "charset_normalizer", None if request.param == "missing" else _Detector
+    )
+    return request.param
+
+
+@pytest.mark.parametrize("suffix", [".obj", ".off", ".stl", ".gltf"])
+def test_garbage_is_not_a_readable_mesh_whichever_decoder_trimesh_has(
+    tmp_path: Path, suffix: str, text_decoder: str
+) -> None:
+    """The issue's probe: md eval on 3,000 random bytes named .obj blamed a missing module
+    ("ModuleNotFoundError: charset_normalizer"); with the module installed trimesh decoded
+    them as cp1252 and parsed whatever came out."""
+    path = tmp_path / f"garbage{suffix}"
+    path.write_bytes(GARBAGE)
+    with pytest.raises(MeshError) as caught:
+        load_trimesh(path)
+    assert str(caught.value) == _not_utf8(path, f"byte {_first_bad_byte(GARBAGE)}")
+
+
+def test_text_in_another_encoding_names_its_first_foreign_byte(
+    tmp_path: Path, text_decoder
+) -> None:
+    latin = tmp_path / "latin.obj"
+    latin.write_bytes(f"# caf\xe9\n{TRIANGLE}".encode("latin-1"))
+    with pytest.raises(MeshError) as caught:
+        load_trimesh(latin)
+    assert str(caught.value) == _not_utf8(latin, "byte 5")
+    # read a chunk (1 MiB) at a time: a character split across two chunks is whole text, and
+    # the byte counts on across them, held bytes included
+    chunk = 2**20
+    long = tmp_path / "long.obj"
+    long.write_bytes(b"#" * (chunk - 1) + "é".encode() + b"\n" + TRIANGLE.encode() + b"\xff")
+    with pytest.raises(MeshError) as caught:
+        load_trimesh(long)
+    assert str(caught.value) == _not_utf8(long, f"byte {chunk + 2 + len(TRIANGLE):,}")
+    split = tmp_path / "split.obj"
+    split.write_bytes(b"#" * (chunk - 1) + b"\xc3(" + TRIANGLE.encode())
+    with pytest.raises(MeshError) as caught:
+        load_trimesh(split)
+    assert str(caught.value) == _not_utf8(split, f"byte {chunk - 1:,}")
+
+
+def test_a_ply_header_that_is_not_utf8_is_not_a_readable_ply(tmp_path: Path, text_decoder) -> None:
+    path = tmp_path / "header.ply"
+    path.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\xff\xfe\n" + GARBAGE)
+    with pytest.raises(MeshError) as caught:
+        load_trimesh(path)
+    assert str(caught.value) == _not_utf8(path, "text in it")
+
+
+def test_binary_and_ascii_stl_still_load_whichever_decoder_trimesh_has(
+    tmp_path: Path, text_decoder
+) -> None:
+    """A binary STL's 80-byte header may hold anything (exporters put colours there): it is
+    not text, and the size its triangle count declares tells the two kinds apart."""
+    data = bytearray(_box().export(file_type="stl"))
+    data[:80] = bytes(range(176, 256))  # not UTF-8
+    binary = tmp_path / "colour.stl"
+    binary.write_bytes(bytes(data))
+    ascii_stl = tmp_path / "box.stl"
+    ascii_stl.write_bytes(_box().export(file_type="stl_ascii").encode())
+    for path in (binary, ascii_stl):
+        loaded = load_trimesh(path)
+        assert len(loaded.faces) == 12 and np.allclose(np.ptp(loaded.vertices, axis=0), EXTENTS)
+
+
+def test_a_missing_optional_package_is_named(tmp_path: Path, monkeypatch) -> None:
+    path = _write(_box(), tmp_path / "box.glb")
+
+    def needs_draco(*args, **kwargs):
+        raise ModuleNotFoundError("No module named 'DracoPy'", name="DracoPy")
+
+    monkeypatch.setattr(trimesh, "load", needs_draco)
+    with pytest.raises(MeshError) as caught:
+        load_trimesh(path)
+    assert str(caught.value) == (
+        f"{path}: cannot read this .glb file: it needs the optional package DracoPy, which is "
+        "not installed"
+    )
