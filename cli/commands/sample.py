@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import click
@@ -102,14 +103,15 @@ def command(
             out, LOG, grid=pipeline.grid, deform_scale=pipeline.deform_scale, fmt=fmt, resume=resume
         )
         seeds = _missing(out, written.earlier, seed, count, {**settings, "refine": config.refine})
-        if compile_ and seeds:
+        missing = count - sum(seed <= line["seed"] < seed + count for line in written.earlier)
+        if compile_ and missing:
             click.echo(COMPILE_NOTE)
         shown, empty = {}, [line for line in written.earlier if line["mesh"] is None]
         with (
             say_how_many_are_whole(
                 "md sample", written, count, out, "the same command with --resume makes the rest"
             ),
-            tqdm(total=pipeline.total_steps(len(seeds)), desc="sample", unit="step") as bar,
+            tqdm(total=pipeline.total_steps(missing), desc="sample", unit="step") as bar,
         ):
             for s in pipeline.generate(seeds, on_step=bar.update):
                 index = s.seed - seed
@@ -145,8 +147,8 @@ def command(
     )
 
 
-def _missing(out: Path, earlier: list[dict], seed: int, count: int, settings: dict) -> list[int]:
-    """The seeds of SEED .. SEED + N - 1 that OUT's earlier samples lack.
+def _missing(out: Path, earlier: list[dict], seed: int, count: int, settings: dict) -> Iterator:
+    """The seeds of SEED .. SEED + N - 1 that OUT's earlier samples lack, as they are taken.
 
     :raises MdError: an earlier sample was made with other settings or another --seed."""
     for line in earlier:
@@ -158,7 +160,7 @@ def _missing(out: Path, earlier: list[dict], seed: int, count: int, settings: di
                 "settings and its --seed, or give --overwrite to start again"
             )
     done = {line["seed"] for line in earlier}
-    return [s for s in range(seed, seed + count) if s not in done]
+    return (s for s in range(seed, seed + count) if s not in done)
 
 
 def _preview(out: Path, earlier: list[dict], shown: dict, device) -> None:

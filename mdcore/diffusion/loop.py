@@ -107,6 +107,11 @@ def generate(
         x = where(keep, x, 0.0)
     for i, (t, prev) in enumerate(zip(timesteps, [*timesteps[1:], -1], strict=True)):
         eps = predict_eps(x, full_labels(t, x.shape[0], x))
+        if tuple(eps.shape) != tuple(x.shape):  # host metadata: no device sync
+            raise MdError(
+                f"the network returned eps {list(eps.shape)} for x {list(x.shape)} at step "
+                f"{i + 1} of {len(timesteps)}: it is no denoiser of this grid's [B, V, C]"
+            )
         x = sampler.step(eps, t, x, generator=generator)
         if known is not None and i < replaced:
             x = where(known_mask, _noised_known(sampler.schedule, known, prev, generator), x)

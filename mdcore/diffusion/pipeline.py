@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from typing import Any, Protocol
 
 import numpy as np
@@ -26,7 +26,7 @@ from mdcore.diffusion.interpolation import frame_noises, frame_weights
 from mdcore.diffusion.loop import check_free_last
 from mdcore.diffusion.sampler import Sampler, build_sampler
 from mdcore.diffusion.schedule import NoiseSchedule
-from mdcore.errors import FieldError
+from mdcore.errors import FieldError, MdError
 from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.tetgrid import TetGrid
 from mdcore.protocols import Extractor
@@ -165,12 +165,13 @@ class Pipeline:
 
     def generate(
         self,
-        seeds: Sequence[int],
+        seeds: Iterable[int],
         *,
         condition: Condition | None = None,
         on_step: Callable[[], Any] | None = None,
     ) -> Iterator[Sample]:
-        """The samples of ``seeds``, in order, batch by batch as they finish.
+        """The samples of ``seeds`` (any iterable: taken a batch at a time), in order, batch
+        by batch as they finish.
 
         :param condition: known entries every sample holds (shape completion).
         :param on_step: called after every denoiser step (a progress bar's update).
@@ -178,22 +179,25 @@ class Pipeline:
         """
         if condition is not None:
             self.check_condition(condition)
-        return self._samples([int(seed) for seed in seeds], condition, on_step)
+        return self._samples(seeds, condition, on_step)
 
     def _samples(
         self,
-        seeds: list[int],
+        seeds: Iterable[int],
         condition: Condition | None,
         on_step: Callable[[], Any] | None,
     ) -> Iterator[Sample]:
-        for start in range(0, len(seeds), self.config.batch):
-            batch = seeds[start : start + self.config.batch]
+        start = 0
+        for batch in _batches(seeds, self.config.batch):
             began = time.perf_counter()
             x_T, x_R, streams = seeded_noise(batch, self.grid.num_verts)
-            states, meshes = self._finish(self._states(x_T, x_R, streams, condition, on_step))
+            states, meshes = self._finish(
+                self._states(x_T, x_R, streams, condition, on_step), batch
+            )
             seconds = (time.perf_counter() - began) / len(batch)
             for i, seed in enumerate(batch):
                 yield Sample(start + i, seed, states[i], meshes[i], seconds)
+            start += len(batch)
 
     def interpolate(
         self, seeds: Sequence[int], frames: int, *, on_step: Callable[[], Any] | None = None
@@ -225,23 +229,22 @@ class Pipeline:
             began = time.perf_counter()
             x_T, x_R = frame_noises(seeds, weights[rows], self.grid.num_verts)
             _, _, streams = seeded_noise(nearer[rows], self.grid.num_verts)
-            states, meshes = self._finish(self._states(x_T, x_R, streams, None, on_step))
+            states, meshes = self._finish(
+                self._states(x_T, x_R, streams, None, on_step), nearer[rows]
+            )
             seconds = (time.perf_counter() - began) / len(states)
             for i, state in enumerate(states):
                 index = start + i
                 yield Sample(index, nearer[index], state, meshes[i], seconds, float(weights[index]))
 
     def states(
-        self, seeds: Sequence[int], *, on_step: Callable[[], Any] | None = None
+        self, seeds: Iterable[int], *, on_step: Callable[[], Any] | None = None
     ) -> np.ndarray:
         """The grid states [N, V, 4] (SDFs ±1) of ``seeds`` without their meshes: what
         :meth:`generate` computes before extraction (:meth:`meshes` does the rest)."""
-        seeds = [int(seed) for seed in seeds]
         parts = []
-        for start in range(0, len(seeds), self.config.batch):
-            x_T, x_R, streams = seeded_noise(
-                seeds[start : start + self.config.batch], self.grid.num_verts
-            )
+        for batch in _batches(seeds, self.config.batch):
+            x_T, x_R, streams = seeded_noise(batch, self.grid.num_verts)
             parts.append(self.predictor.numpy(self._states(x_T, x_R, streams, None, on_step)))
         return np.concatenate(parts)
 
@@ -262,9 +265,21 @@ class Pipeline:
         to_numpy = self.predictor.numpy
         return [Mesh(to_numpy(mesh.verts), to_numpy(mesh.faces)) for mesh in meshes]
 
-    def _finish(self, x: Array) -> tuple[np.ndarray, list[Mesh]]:
-        """Grid states x [B, V, 4] (the predictor's arrays) on the host, and their meshes."""
-        return self.predictor.numpy(x), self._to_host(self._extract(x))
+    def _finish(self, x: Array, seeds: Sequence[int]) -> tuple[np.ndarray, list[Mesh]]:
+        """Grid states x [B, V, 4] (the predictor's arrays) of ``seeds`` on the host, and
+        their meshes.
+
+        :raises MdError: a state holds NaN or inf, which only the network can have put there
+            (checked once a batch, where the states come to the host anyway)."""
+        states = self.predictor.numpy(x)
+        bad = ~np.isfinite(states).reshape(len(states), -1).all(axis=1)
+        if bad.any():
+            which = ", ".join(str(seed) for seed, b in zip(seeds, bad, strict=True) if b)
+            raise MdError(
+                f"the network returned NaN or inf: the grid states of seed(s) {which} hold "
+                "them; check the run's weights (did its training diverge?), or sample in fp32"
+            )
+        return states, self._to_host(self._extract(x))
 
     def _states(
         self,
@@ -295,3 +310,15 @@ class Pipeline:
             progress=on_step,
             **held,
         )
+
+
+def _batches(seeds: Iterable[int], size: int) -> Iterator[list[int]]:
+    """``seeds`` as lists of ``size`` (the last one shorter), taken as they are needed."""
+    batch: list[int] = []
+    for seed in seeds:
+        batch.append(int(seed))
+        if len(batch) == size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch

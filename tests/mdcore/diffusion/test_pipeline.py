@@ -16,7 +16,7 @@ from mdcore.diffusion.config import SampleConfig
 from mdcore.diffusion.pipeline import Condition, Pipeline
 from mdcore.diffusion.sampler import build_sampler
 from mdcore.diffusion.schedule import NoiseSchedule
-from mdcore.errors import FieldError
+from mdcore.errors import FieldError, MdError
 from mdcore.geometry.marching_tets_numpy import NumpyMarchingTets
 
 GRID = build(8)
@@ -169,3 +169,36 @@ def test_the_sampling_defaults_have_one_source():
     assert SampleConfig.from_dict(SampleConfig(options={"eta": 0.2}).to_dict()) == SampleConfig(
         options={"eta": 0.2}
     )
+
+
+def test_seeds_may_be_any_iterable_taken_a_batch_at_a_time():
+    listed = list(pipeline(batch=2).generate([3, 4, 5]))
+    streamed = list(pipeline(batch=2).generate(iter(range(3, 6))))
+    assert [s.index for s in streamed] == [0, 1, 2] and [s.seed for s in streamed] == [3, 4, 5]
+    for a, b in zip(listed, streamed, strict=True):
+        np.testing.assert_array_equal(a.x, b.x)
+
+
+class Broken(Wobbly):
+    def __init__(self, how: str) -> None:
+        super().__init__()
+        self.how = how
+
+    def __call__(self, x, t):
+        eps = super().__call__(x, t)
+        if self.how == "shape":
+            return eps[..., :3]
+        eps[1, 5, 2] = np.nan  # the second sample of the batch only
+        return eps
+
+
+def test_a_network_that_returns_the_wrong_shape_or_nan_is_one_line_naming_where():
+    p = pipeline(batch=2)
+    p.predictor = Broken("shape")
+    with pytest.raises(
+        MdError, match=r"returned eps \[2, \d+, 3\] for x \[2, \d+, 4\] at step 1 of 5"
+    ):
+        list(p.generate([0, 1]))
+    p.predictor = Broken("nan")
+    with pytest.raises(MdError, match=r"returned NaN or inf: the grid states of seed\(s\) 8 hold"):
+        list(p.generate([7, 8]))
