@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -40,11 +39,12 @@ def synthetic_dataset(folder: Path, *, resolution: int = 8, n: int = 4, seed: in
 def train_tiny(data: Path, run: Path, *, denoiser: str = "unet3d", steps: int = 8) -> Path:
     """A few steps of the ``tiny`` preset: weights that are not the zero-initialised ones."""
     from mdcore.train.data import GridDataset
+    from mdcore.train.run_folder import read_config
     from mdcore.train.session import train
 
     options = {"steps": steps, "batch": 2, "checkpoint_every": steps, "lr": 1e-3}
     train(GridDataset.load(data), run, denoiser=denoiser, preset="tiny", options=options)
-    assert json.loads((run / "config.json").read_text())["step"] == steps
+    assert read_config(run).step == steps
     return run
 
 

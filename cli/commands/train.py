@@ -44,11 +44,14 @@ class _Progress:
         self.bar: tqdm | None = None
 
     def start(self, session: TrainSession) -> None:
-        config, train_config = session.config, session.train_config
+        config, train_config, plan = session.config, session.train_config, session.plan
         steps = train_config.steps
-        verb = f"resuming at step {config.step}" if config.step else "training"
+        for damaged in plan.passed:
+            click.echo(f"md train: {damaged}; removed", err=True)
+        if plan.start is not None:
+            click.echo(f"resuming from {plan.start.folder} (step {plan.start.step})")
         click.echo(
-            f"{verb} {config.describe()}: {len(session.data)} records, batch "
+            f"training {config.describe()}: {len(session.data)} records, batch "
             f"{train_config.batch} over {session.info.world} process(es), {steps} steps on "
             f"{session.device} -> {session.run}"
         )
@@ -116,6 +119,11 @@ class _Progress:
     help=f"Steps between checkpoints. {_default('checkpoint_every')}",
 )
 @click.option(
+    "--keep",
+    type=click.IntRange(1),
+    help=f"Checkpoints kept (the newest); older ones are removed. {_default('keep')}",
+)
+@click.option(
     "--log-every", type=click.IntRange(1), help=f"Steps per metrics row. {_default('log_every')}"
 )
 @click.option(
@@ -132,12 +140,13 @@ class _Progress:
 def command(data, out, denoiser, preset, resume, device, tensorboard, **options) -> None:
     """Train a denoiser on the fitted records in DATA (a folder written by md fit).
 
-    RUN (--out) receives config.json before the first step, then at every checkpoint
-    model.safetensors, ema.safetensors (the weights sampling uses), train_state.safetensors
-    and train_state.json; metrics.csv gets a row every --log-every steps and loss.png is
-    redrawn at each checkpoint. --resume continues exactly where the checkpoint left off;
-    options not given keep the run's values. Under torchrun, every process takes its share
-    of the global --batch.
+    RUN (--out) receives config.json before the first step, then every --checkpoint-every
+    steps a checkpoint folder RUN/checkpoints/step-NNNNNNNN (weights, EMA weights, optimiser
+    state, its config and a manifest), written whole or not at all; the newest --keep stay.
+    metrics.csv gets a row every --log-every steps and loss.png is redrawn at each
+    checkpoint. --resume continues exactly where the newest whole checkpoint left off;
+    options not given keep the run's values. One md train writes a RUN at a time. Under
+    torchrun, every process takes its share of the global --batch.
 
     \b
     Example:
@@ -147,8 +156,10 @@ def command(data, out, denoiser, preset, resume, device, tensorboard, **options)
       torchrun --nproc_per_node=4 -m md_cli train chair-grids --out run --batch 64
     """
     from mdcore import registry
+    from mdcore.folder_lock import hold
     from mdcore.train import distributed
     from mdcore.train.data import GridDataset
+    from mdcore.train.run_folder import checkpoint_folder
     from mdcore.train.session import train
 
     options = {key: value for key, value in options.items() if value is not None}
@@ -157,7 +168,10 @@ def command(data, out, denoiser, preset, resume, device, tensorboard, **options)
         denoiser = registry.pick("denoiser", denoiser, device)
     elif denoiser == "auto":
         denoiser = None  # the run's own
-    with _say_where_it_stopped(distributed.from_env().is_main), ExitStack() as stack:
+    is_main = distributed.from_env().is_main
+    with _say_where_it_stopped(is_main), ExitStack() as stack:
+        if is_main:  # the one process that writes RUN
+            stack.enter_context(hold(out, "md train"))
         progress = _Progress(stack)
         result = train(
             dataset,
@@ -175,5 +189,5 @@ def command(data, out, denoiser, preset, resume, device, tensorboard, **options)
     if progress.bar is not None:
         click.echo(
             f"step {result.step}: loss {result.loss:.4g}, {result.seconds:.1f} s of training; "
-            f"checkpoint in {out}"
+            f"checkpoint in {checkpoint_folder(out, result.step)}"
         )

@@ -1,24 +1,17 @@
 """A training run's checkpoints: weights, EMA weights and optimiser state, no pickles.
 
-    RUN/config.json              what the run is (denoiser + config, grid, schedule, training
-                                 config, md version) and the step of the checkpoint
-                                 (:mod:`mdcore.train.run_config`)
-    RUN/model.safetensors        the network's weights
-    RUN/ema.safetensors          their exponential moving average (what sampling uses)
-    RUN/train_state.safetensors  the optimiser's tensors, per parameter name
-    RUN/train_state.json         step, epoch, position in the epoch, EMA updates, optimiser
-                                 hyper-parameters, training seconds
-
-Every file is written to a temp file and renamed. A checkpoint writes all its temp files
-before renaming any, so an interrupted write leaves at most a few renames undone; every file
-carries its step, and loading refuses a folder whose files disagree.
+A checkpoint is one folder, ``RUN/checkpoints/step-00000020/`` (the layout is in
+:mod:`mdcore.train.run_folder`), written as a unit (:mod:`mdcore.train.commit`). Every file
+of it carries the run's id and the step: the safetensors files in their metadata, the JSON
+files as keys, so loading refuses a file of another run or of another step, naming it.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
-from collections.abc import Callable, Sequence
+import errno
+import re
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,32 +21,34 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from mdcore import components
-from mdcore.atomic import atomic_write
 from mdcore.diffusion.schedule import NoiseSchedule
-from mdcore.errors import MdError
+from mdcore.errors import one_line
 from mdcore.geometry.tetgrid import TetGrid
+from mdcore.train.commit import FileWriter, commit_folder
 from mdcore.train.ema import EMA
-from mdcore.train.run_config import CONFIG, RunConfig, read_config
+from mdcore.train.manifest import MANIFEST
+from mdcore.train.run_config import CONFIG, RunConfig
+from mdcore.train.run_folder import (
+    EMA_WEIGHTS,
+    MODEL,
+    STATE,
+    CheckpointError,
+    checkpoint_folder,
+    folder_of,
+    foreign_file,
+    prune,
+    read_config,
+)
 from mdcore.train.strict import first_mismatch
-
-MODEL = "model.safetensors"
-EMA_WEIGHTS = "ema.safetensors"
-STATE = "train_state.safetensors"
-STATE_JSON = "train_state.json"
-#: what a complete checkpoint holds besides config.json
-CHECKPOINT_FILES = (MODEL, EMA_WEIGHTS, STATE, STATE_JSON)
-
-
-class CheckpointError(MdError):
-    """A run folder that cannot be read or does not fit what it is loaded into."""
+from mdcore.train.train_state import STATE_JSON, TrainState
 
 
 def build_model(
-    run: str | Path, config: RunConfig, device: torch.device | str = "cpu"
+    where: str | Path, config: RunConfig, device: torch.device | str = "cpu"
 ) -> tuple[TetGrid, nn.Module]:
-    """The grid and denoiser that ``run``'s config.json names, the network freshly
-    initialised (from the global generator) and on ``device``."""
-    where = Path(run) / CONFIG
+    """The grid and denoiser that the config.json in the folder ``where`` names, the
+    network freshly initialised (from the global generator) and on ``device``."""
+    where = Path(where) / CONFIG
     grid = components.named("grid", config.grid, where=where)(resolution=config.resolution)
     factory = components.named("denoiser", config.denoiser, where=where)
     model = factory(grid, factory.config_class.from_dict(config.model, where))
@@ -63,30 +58,20 @@ def build_model(
 # saving ------------------------------------------------------------------------------
 
 
-def _cpu(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    return {name: t.detach().to("cpu").contiguous() for name, t in tensors.items()}
+def _tensor_file(tensors: dict[str, torch.Tensor], config: RunConfig) -> FileWriter:
+    """Writes ``tensors`` (copied to the CPU when the file is written) with the run's id and
+    the step in the metadata."""
+    metadata = {"step": str(config.step), "run_id": config.run_id}
 
+    def write(path: Path) -> None:
+        cpu = {name: t.detach().to("cpu").contiguous() for name, t in tensors.items()}
+        try:
+            save_file(cpu, str(path), metadata=metadata)
+        except SafetensorError as exc:  # its I/O errors are text: "... (os error 28)"
+            code = re.search(r"\(os error (\d+)\)", str(exc))
+            raise OSError(int(code[1]) if code else errno.EIO, one_line(exc)) from None
 
-def _tensor_file(tensors: dict[str, torch.Tensor], step: int) -> Callable[[Path], None]:
-    tensors = _cpu(tensors)
-    return lambda tmp: save_file(tensors, str(tmp), metadata={"step": str(step)})
-
-
-def _text_file(text: str) -> Callable[[Path], None]:
-    return lambda tmp: tmp.write_text(text, encoding="utf-8")
-
-
-def _write_together(files: Sequence[tuple[Path, Callable[[Path], None]]]) -> None:
-    """Write every file to its temp file first; the renames follow, the first file's last."""
-    if not files:
-        return
-    (path, write), *rest = files
-
-    def write_then_rest(tmp: Path) -> None:
-        write(tmp)
-        _write_together(rest)
-
-    atomic_write(path, write_then_rest)
+    return write
 
 
 def optimizer_tensors(optimizer: torch.optim.Optimizer, names: Sequence[str]):
@@ -111,26 +96,39 @@ def save_checkpoint(
     ema: EMA,
     optimizer: torch.optim.Optimizer,
     progress: dict[str, Any],
-) -> None:
-    """Every file of a checkpoint at ``config.step``.
+    keep: int,
+) -> Path:
+    """Commit the checkpoint of ``config.step`` to ``RUN/checkpoints/step-N/``, then remove
+    all but the newest ``keep`` checkpoints.
 
-    :param progress: JSON-safe training position (epoch, position, seconds) for
-        train_state.json; the step, EMA update count and optimiser groups are added here.
+    :param progress: ``epoch``, ``position`` and ``seconds`` for train_state.json.
+    :returns: the checkpoint's folder.
+    :raises WriteError: it could not be written (nothing of it is left; the older
+        checkpoints are as they were).
     """
-    run = Path(run)
-    step = config.step
     names = [name for name, _ in model.named_parameters()]
     tensors, groups = optimizer_tensors(optimizer, names)
-    state = {**progress, "step": step, "ema_updates": ema.num_updates, "param_groups": groups}
-    _write_together(
-        [
-            (run / STATE_JSON, _text_file(json.dumps(state, indent=2, sort_keys=True) + "\n")),
-            (run / CONFIG, _text_file(config.to_json())),
-            (run / MODEL, _tensor_file(model.state_dict(), step)),
-            (run / EMA_WEIGHTS, _tensor_file(ema.weights, step)),
-            (run / STATE, _tensor_file(tensors, step)),
-        ]
+    state = TrainState(
+        **progress,
+        step=config.step,
+        ema_updates=ema.num_updates,
+        param_groups=groups,
+        run_id=config.run_id,
     )
+    folder = commit_folder(
+        checkpoint_folder(run, config.step),
+        config.run_id,
+        config.step,
+        [
+            (CONFIG, config.file_text().encode()),
+            (STATE_JSON, state.to_json().encode()),
+            (MODEL, _tensor_file(model.state_dict(), config)),
+            (EMA_WEIGHTS, _tensor_file(ema.weights, config)),
+            (STATE, _tensor_file(tensors, config)),
+        ],
+    )
+    prune(run, keep)
+    return folder
 
 
 # loading -----------------------------------------------------------------------------
@@ -145,33 +143,44 @@ def _require(path: Path) -> Path:
     return path
 
 
-def _read_tensors(path: Path, device: torch.device | str) -> tuple[dict[str, torch.Tensor], int]:
-    """A checkpoint tensor file's tensors and the step it was written at."""
-    try:
-        tensors = load_file(str(_require(path)), device=str(device))
-        with safe_open(str(path), framework="pt") as f:
-            step = int((f.metadata() or {})["step"])
-    except (SafetensorError, OSError, KeyError, ValueError) as exc:
-        raise CheckpointError(f"{path}: not a readable checkpoint file ({exc})") from None
-    return tensors, step
+def _check_origin(path: Path, metadata: dict[str, Any], config: RunConfig) -> None:
+    """``path``'s run id and step (from its metadata or JSON) are its checkpoint's.
 
-
-def _check_step(path: Path, step: int, expected: int) -> None:
-    if step != expected:
+    A file without an id is a file of the flat layout, from before md had ids: accepted
+    only there (a folder without a manifest)."""
+    theirs = metadata.get("run_id", "")
+    legacy = theirs == "" and not (path.parent / MANIFEST).is_file()
+    if theirs != config.run_id and not legacy:
+        raise foreign_file(path, theirs, config.run_id)
+    if str(metadata.get("step")) != str(config.step):
         raise CheckpointError(
-            f"{path} is from step {step} but {path.parent / CONFIG} says step {expected}: the "
-            f"run was interrupted while writing a checkpoint; train a new run in another folder"
+            f"{path} is from step {metadata.get('step')} but {path.parent / CONFIG} says step "
+            f"{config.step}: the folder mixes the files of two checkpoints; resume or load "
+            f"another checkpoint"
         )
 
 
+def _read_tensors(
+    path: Path, device: torch.device | str, config: RunConfig
+) -> dict[str, torch.Tensor]:
+    """A checkpoint tensor file's tensors, checked to be of ``config``'s run and step."""
+    try:
+        tensors = load_file(str(_require(path)), device=str(device))
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: not a readable checkpoint file ({exc})") from None
+    _check_origin(path, metadata, config)
+    return tensors
+
+
 def load_weights(
-    run: str | Path, model: nn.Module, config: RunConfig, file: str = EMA_WEIGHTS
+    folder: str | Path, model: nn.Module, config: RunConfig, file: str = EMA_WEIGHTS
 ) -> None:
-    """Load ``file`` (``model.safetensors`` or ``ema.safetensors``) strictly into ``model``."""
-    path = Path(run) / file
-    device = next(model.parameters()).device
-    tensors, step = _read_tensors(path, device)
-    _check_step(path, step, config.step)
+    """Load ``file`` (``model.safetensors`` or ``ema.safetensors``) of the checkpoint folder
+    ``folder``, whose config.json is ``config``, strictly into ``model``."""
+    path = Path(folder) / file
+    tensors = _read_tensors(path, next(model.parameters()).device, config)
     problem = first_mismatch(model.state_dict(), tensors)
     if problem is not None:
         raise CheckpointError(
@@ -179,16 +188,6 @@ def load_weights(
             f"another version of the denoiser, or config.json was edited)"
         )
     model.load_state_dict(tensors, strict=True)
-
-
-def _read_state_json(run: Path, config: RunConfig) -> dict[str, Any]:
-    path = _require(run / STATE_JSON)
-    try:
-        state = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{path}: not a training state ({exc})") from None
-    _check_step(path, int(state.get("step", -1)), config.step)
-    return state
 
 
 def _optimizer_state(
@@ -223,28 +222,32 @@ def _optimizer_state(
 
 
 def load_train_state(
-    run: str | Path,
+    folder: str | Path,
     config: RunConfig,
     model: nn.Module,
     ema: EMA,
     optimizer: torch.optim.Optimizer,
-) -> dict[str, Any]:
-    """Weights, EMA and optimiser of the checkpoint into the given objects; returns the
-    contents of train_state.json."""
-    run = Path(run)
-    state = _read_state_json(run, config)
-    load_weights(run, model, config, MODEL)
-    weights, step = _read_tensors(run / EMA_WEIGHTS, next(model.parameters()).device)
-    _check_step(run / EMA_WEIGHTS, step, config.step)
+) -> TrainState:
+    """Weights, EMA and optimiser of the checkpoint in ``folder`` (whose config.json is
+    ``config``) into the given objects; returns its train_state.json."""
+    folder = Path(folder)
+    path = _require(folder / STATE_JSON)
+    state = TrainState.load(path)
+    _check_origin(path, {"run_id": state.run_id, "step": state.step}, config)
+    load_weights(folder, model, config, MODEL)
+    weights = _read_tensors(folder / EMA_WEIGHTS, next(model.parameters()).device, config)
     problem = first_mismatch(ema.weights, weights)
     if problem is not None:
         raise CheckpointError(
-            f"{run / EMA_WEIGHTS} does not fit the network of {config.describe()}: {problem}"
+            f"{folder / EMA_WEIGHTS} does not fit the network of {config.describe()}: {problem}"
         )
-    ema.load_state_dict({"weights": weights, "num_updates": state["ema_updates"]})
-    tensors, step = _read_tensors(run / STATE, "cpu")
-    _check_step(run / STATE, step, config.step)
-    optimizer.load_state_dict(_optimizer_state(tensors, state["param_groups"], model, run / STATE))
+    ema.load_state_dict({"weights": weights, "num_updates": state.ema_updates})
+    tensors = _read_tensors(folder / STATE, "cpu", config)
+    rebuilt = _optimizer_state(tensors, state.param_groups, model, folder / STATE)
+    try:
+        optimizer.load_state_dict(rebuilt)
+    except ValueError as exc:  # groups of other sizes than the model's
+        raise CheckpointError(f"{path} does not fit the optimiser: {exc}") from None
     return state
 
 
@@ -252,7 +255,7 @@ def load_train_state(
 class Checkpoint:
     """A trained network ready to denoise.
 
-    :ivar config: the run's config.json.
+    :ivar config: the config.json of the checkpoint loaded (``step``: its step).
     :ivar grid: the grid it denoises.
     :ivar model: the network in eval mode, with the weights asked for.
     """
@@ -269,11 +272,13 @@ class Checkpoint:
 def load_checkpoint(
     run: str | Path, device: torch.device | str = "cpu", *, ema: bool = True
 ) -> Checkpoint:
-    """The network ``run``'s config.json names (:func:`build_model`) with its EMA weights,
-    or the raw weights with ``ema=False``; strict about files, names and shapes."""
+    """The network of ``run``'s newest whole checkpoint (:func:`read_config`) with its EMA
+    weights, or the raw weights with ``ema=False``; strict about files, names and shapes.
+    ``run`` may be a checkpoint folder (``RUN/checkpoints/step-00000020``) too."""
     config = read_config(run)
     if config.step == 0:
         raise CheckpointError(f"{run} has no checkpoint yet (its run stopped before one)")
-    grid, model = build_model(run, config, device)
-    load_weights(run, model, config, EMA_WEIGHTS if ema else MODEL)
+    folder = folder_of(run, config.step)
+    grid, model = build_model(folder, config, device)
+    load_weights(folder, model, config, EMA_WEIGHTS if ema else MODEL)
     return Checkpoint(config, grid, model.eval())

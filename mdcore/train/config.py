@@ -29,6 +29,7 @@ class TrainConfig(StrictConfig):
         float32).
     :ivar compile: run the network through ``torch.compile``.
     :ivar checkpoint_every: steps between checkpoints (the last step always writes one).
+    :ivar keep: checkpoints kept, the newest; older ones are removed after each checkpoint.
     :ivar log_every: steps per metrics.csv row.
     :ivar seed: seeds the initial weights, the data order and every draw.
     :ivar shift: half-width of the global offset shift (augmentation): every sample's
@@ -48,12 +49,13 @@ class TrainConfig(StrictConfig):
     precision: str = "fp32"
     compile: bool = False
     checkpoint_every: int = 1000
+    keep: int = 2
     log_every: int = 10
     seed: int = 0
     shift: float = 0.005
 
     def __post_init__(self) -> None:
-        at_least = {"steps": 1, "batch": 1, "warmup": 0, "checkpoint_every": 1, "log_every": 1}
+        at_least = dict(steps=1, batch=1, warmup=0, checkpoint_every=1, keep=1, log_every=1)
         for name, low in at_least.items():
             if getattr(self, name) < low:
                 raise FieldError(name, getattr(self, name), f"must be at least {low}")

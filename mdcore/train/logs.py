@@ -7,7 +7,7 @@ import dataclasses
 import io
 from pathlib import Path
 
-from mdcore.atomic import atomic_write, atomic_write_text
+from mdcore.atomic import atomic_write, atomic_write_text, write_error
 from mdcore.errors import MdError
 
 METRICS = "metrics.csv"
@@ -83,8 +83,11 @@ class MetricsLog:
         self.writer = summary_writer_class()(str(self.run / TENSORBOARD)) if tensorboard else None
 
     def append(self, row: LogRow) -> None:
-        with open(self.path, "a", newline="") as f:
-            f.write(_csv_text([row], header=False))
+        try:
+            with open(self.path, "a", newline="") as f:
+                f.write(_csv_text([row], header=False))
+        except OSError as exc:
+            raise write_error(self.path, exc) from None
         if self.writer is not None:
             for name in ("loss", "lr", "samples_per_s"):
                 self.writer.add_scalar(f"train/{name}", getattr(row, name), row.step)

@@ -1,5 +1,6 @@
 """What a run in a folder trains with: a new run's config, or the one the folder holds with
-the options a resume changes, checked against the records and the denoiser asked for."""
+the options a resume changes and the checkpoint it resumes from, checked against the records
+and the denoiser asked for."""
 
 from __future__ import annotations
 
@@ -14,13 +15,34 @@ from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.errors import FieldError, MdError
 from mdcore.train.config import TrainConfig
 from mdcore.train.data import GridDataset
-from mdcore.train.run_config import CONFIG, RunConfig, read_config
+from mdcore.train.run_config import CONFIG, RunConfig, new_run_id, read_run_config
+from mdcore.train.run_folder import Damaged, Found, is_leftover, survey
+
+
+@dataclasses.dataclass(frozen=True)
+class RunPlan:
+    """What a run in a folder trains with.
+
+    :ivar config: the run's config; ``step``: where training starts (the checkpoint it
+        resumes from, or 0).
+    :ivar own: what ``RUN/config.json`` holds while it trains (written where the file
+        differs: a new run, a resume that changes options).
+    :ivar start: the checkpoint it resumes from; ``None``: it starts at step 0.
+    :ivar passed: checkpoint folders that are not whole, newest first: newer ones a resume
+        passed over, or all of them when no whole one is left. Training removes them.
+    """
+
+    config: RunConfig
+    own: RunConfig
+    start: Found | None = None
+    passed: tuple[Damaged, ...] = ()
 
 
 def _existing_run(run: Path) -> RunConfig | None:
     if (run / CONFIG).is_file():
-        return read_config(run)
-    if run.exists() and (not run.is_dir() or any(run.iterdir())):
+        return read_run_config(run)
+    holds = run.is_dir() and any(not is_leftover(p.name) for p in run.iterdir())
+    if run.exists() and (not run.is_dir() or holds):
         raise MdError(f"{run} exists and is not a training run; give another run folder")
     return None
 
@@ -87,6 +109,7 @@ def _new_run(
         train=TrainConfig.from_dict(options).to_dict(),
         data={"folder": str(data.folder), "records": len(data)},
         version=mdcore.__version__,
+        run_id=new_run_id(),
     )
 
 
@@ -99,8 +122,9 @@ def plan_run(
     options: Mapping[str, Any] | None = None,
     resume: bool = False,
     schedule: NoiseSchedule | None = None,
-) -> RunConfig:
-    """The config a run in ``run`` trains with, checked against what ``run`` already holds.
+) -> RunPlan:
+    """What a run in ``run`` trains with, checked against what ``run`` already holds; reads
+    the folder, writes nothing.
 
     :param denoiser: a registered denoiser's name; ``None``: the run's own when resuming (a
         new run needs a name: the caller resolves ``auto`` choices).
@@ -108,28 +132,37 @@ def plan_run(
         denoiser's default.
     :param options: :class:`TrainConfig` fields to set; the others are the run's own when
         resuming, else the defaults.
-    :param resume: continue the run ``run`` holds from its checkpoint.
+    :param resume: continue the run ``run`` holds from its newest whole checkpoint (every
+        file checked against its manifest's sha256; a run without an id gets one).
     :param schedule: a new run's noise schedule (default: :class:`NoiseSchedule`'s).
     :raises FieldError: a bad option, ``resume`` without a run, no ``denoiser`` for a new run.
-    :raises MdError: ``run`` holds another run, or files that are no run.
+    :raises MdError: ``run`` holds another run, files that are no run, or a file of another
+        run.
     """
     run = Path(run)
     options = dict(options or {})
-    existing = _existing_run(run)
-    if resume and existing is None:
+    own = _existing_run(run)
+    if resume and own is None:
         raise FieldError("resume", True, f"{run} holds no run (no {CONFIG}); start a new one")
-    if existing is not None:
-        _check_same_run(run, existing, denoiser, preset, data, resume)
-        if resume:
-            return dataclasses.replace(
-                existing,
-                train=_resumed(run, existing, options),
-                data={"folder": str(data.folder), "records": len(data)},
-                version=mdcore.__version__,
-            )
-        if existing.step > 0:
+    if own is None:
+        config = _new_run(run, data, denoiser, preset, options, schedule)
+        return RunPlan(config, config)
+    _check_same_run(run, own, denoiser, preset, data, resume)
+    found = survey(run, own, digests=resume)
+    if not resume:
+        if found.found is not None:
             raise MdError(
-                f"{run} already holds {existing.describe()} at step {existing.step}; resume "
+                f"{run} already holds {own.describe()} at step {found.found.step}; resume "
                 f"it, or give another run folder"
             )
-    return _new_run(run, data, denoiser, preset, options, schedule)
+        config = _new_run(run, data, denoiser, preset, options, schedule)
+        return RunPlan(config, config, passed=found.damaged)
+    kept = dataclasses.replace(
+        own,
+        train=_resumed(run, own, options),
+        data={"folder": str(data.folder), "records": len(data)},
+        version=mdcore.__version__,
+        run_id=own.run_id or new_run_id(),
+    )
+    step = found.found.step if found.found is not None else 0
+    return RunPlan(kept.at_step(step), kept, found.found, found.damaged)

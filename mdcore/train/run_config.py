@@ -1,4 +1,5 @@
-"""A training run's ``config.json``: what the run is and the step of its checkpoint.
+"""A training run's ``config.json``: what the run is, written at the top of the run folder and
+into each of its checkpoints (:mod:`mdcore.train.run_folder`).
 
 Torch-free, like the noise schedule it names, so that reading what a run holds imports no
 network code.
@@ -7,6 +8,8 @@ network code.
 from __future__ import annotations
 
 import dataclasses
+import json
+import secrets
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -16,6 +19,11 @@ from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.errors import MdError
 
 CONFIG = "config.json"
+
+
+def new_run_id() -> str:
+    """A run's id: 16 random hex digits, made when the run starts."""
+    return secrets.token_hex(8)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,7 +39,13 @@ class RunConfig(StrictConfig):
     :ivar train: the training config (``TrainConfig.to_dict``).
     :ivar data: where the records came from: ``{"folder": str, "records": int}``.
     :ivar version: the md version that wrote the run.
-    :ivar step: optimisation steps in the checkpoint; 0 before the first one.
+    :ivar run_id: the run's id (:func:`new_run_id`), carried by every file of the run, so
+        that a file copied in from another run is refused; empty in runs written before
+        md had ids.
+    :ivar step: optimisation steps in the checkpoint this config belongs to; 0 for the
+        config at the top of a run folder (its checkpoints hold their steps), except in the
+        flat layout of runs written before ``checkpoints/``, whose one checkpoint lies at
+        the top beside it.
     """
 
     KIND: ClassVar[str] = "run config"
@@ -46,6 +60,7 @@ class RunConfig(StrictConfig):
     train: dict[str, Any]
     data: dict[str, Any]
     version: str
+    run_id: str = ""
     step: int = 0
 
     @property
@@ -62,14 +77,23 @@ class RunConfig(StrictConfig):
     def at_step(self, step: int) -> RunConfig:
         return dataclasses.replace(self, step=step)
 
+    def file_text(self) -> str:
+        """The JSON of ``config.json``: the fields in order, ``step`` left out when it is 0
+        (the top of a run folder, whose steps are its checkpoints')."""
+        values = self.to_dict()
+        if self.step == 0:
+            del values["step"]
+        return json.dumps(values, indent=2) + "\n"
+
 
 def write_config(run: str | Path, config: RunConfig) -> None:
-    """config.json alone, before the first step, so a run folder always says what it holds."""
-    atomic_write_text(Path(run) / CONFIG, config.to_json())
+    """``RUN/config.json``, atomically: before the run's first step, and again when a resume
+    changes it."""
+    atomic_write_text(Path(run) / CONFIG, config.file_text())
 
 
-def read_config(run: str | Path) -> RunConfig:
-    """The config.json of the run folder ``run``, strictly (:class:`RunConfig`).
+def read_run_config(run: str | Path) -> RunConfig:
+    """``RUN/config.json``, strictly (:class:`RunConfig`): the run's identity and options.
 
     :raises MdError: ``run`` is no folder, or holds no config.json.
     :raises mdcore.config.ConfigError: config.json does not fit :class:`RunConfig`.

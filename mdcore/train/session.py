@@ -12,6 +12,7 @@ from typing import Any
 
 import torch
 
+from mdcore.atomic import WriteError
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.errors import MdError
 from mdcore.train import distributed
@@ -20,8 +21,9 @@ from mdcore.train.config import TrainConfig
 from mdcore.train.data import BatchOrder, GridDataset
 from mdcore.train.distributed import DistInfo
 from mdcore.train.logs import LogRow, MetricsLog, summary_writer_class
-from mdcore.train.plan import plan_run
-from mdcore.train.run_config import CONFIG, RunConfig, write_config
+from mdcore.train.plan import RunPlan, plan_run
+from mdcore.train.run_config import CONFIG, write_config
+from mdcore.train.run_folder import clean
 from mdcore.train.signals import StopRequest
 from mdcore.train.step import Trainer, init_seed
 
@@ -47,18 +49,24 @@ class _Window:
 
 class TrainSession:
     """A run folder opened for training (see :func:`open_run`): the network built and
-    initialised from the seed, or restored from the run's checkpoint."""
+    initialised from the seed, or restored from the checkpoint the plan resumes from; the
+    run folder cleaned of what killed writers left and its config.json written.
+
+    :ivar plan: what it trains with (:class:`~mdcore.train.plan.RunPlan`).
+    :ivar config: the run's config at the last checkpoint (``step``).
+    """
 
     def __init__(
         self,
         data: GridDataset,
         run: Path,
-        config: RunConfig,
+        plan: RunPlan,
         device: torch.device,
         info: DistInfo,
         tensorboard: bool,
     ) -> None:
-        self.data, self.run, self.config, self.device, self.info = data, run, config, device, info
+        self.data, self.run, self.plan, self.device, self.info = data, run, plan, device, info
+        self.config = config = plan.config
         self.train_config = TrainConfig.from_dict(config.train, run / CONFIG)
         seed = self.train_config.seed
         with torch.random.fork_rng(devices=[]):
@@ -69,15 +77,16 @@ class TrainSession:
         self.trainer = Trainer(
             model.to(device), config.noise_schedule(), self.train_config, device, info
         )
-        state = self._restore() if config.step > 0 else {}
-        self.seconds = float(state.get("seconds", 0.0))
+        self.seconds = self._restore() if plan.start is not None else 0.0
         self.order = BatchOrder(len(data), self.train_config.batch, seed, info.rank, info.world)
         distributed.barrier(info)  # every process has read the run before it is written to
         self.logs = None
         self._began = time.perf_counter()
         if info.is_main:
-            if config.step == 0:
-                write_config(run, config)
+            clean(run, tuple(damaged.folder for damaged in plan.passed))
+            top = run / CONFIG
+            if not top.is_file() or top.read_text(encoding="utf-8") != plan.own.file_text():
+                write_config(run, plan.own)
             self.logs = MetricsLog(run, config.step, tensorboard=tensorboard)
 
     @property
@@ -85,9 +94,11 @@ class TrainSession:
         """The run is at its step count already: training it trains no step."""
         return self.config.step >= self.train_config.steps
 
-    def _restore(self) -> dict[str, Any]:
-        t = self.trainer
-        return load_train_state(self.run, self.config, t.model, t.ema, t.optimizer)
+    def _restore(self) -> float:
+        """Restore the plan's checkpoint; returns its training seconds."""
+        t, start = self.trainer, self.plan.start
+        state = load_train_state(start.folder, start.config, t.model, t.ema, t.optimizer)
+        return state.seconds
 
     def _batch(self, step: int) -> torch.Tensor:
         """This process's clean grids of ``step``, [b, V, 4] on the device."""
@@ -119,23 +130,28 @@ class TrainSession:
             self.logs.append(row)
         return row
 
+    def _saved(self) -> str:
+        """What is left to resume from, for the error that stops the run."""
+        if self.config.step > 0:
+            return f"the last good checkpoint (step {self.config.step}) is intact in {self.run}"
+        return f"no checkpoint was written to {self.run} yet"
+
     def _stop(self, step: int, value: float) -> None:
-        saved = (
-            f"the last good checkpoint (step {self.config.step}) is intact in {self.run}"
-            if self.config.step > 0
-            else f"no checkpoint was written to {self.run} yet"
+        raise MdError(
+            f"loss became {value} at step {step}; {self._saved()} (lower lr, or resume from it)"
         )
-        raise MdError(f"loss became {value} at step {step}; {saved} (lower lr, or resume from it)")
 
     def _checkpoint(self, step: int) -> None:
-        self.config = self.config.at_step(step)
+        config = self.config.at_step(step)
         if self.info.is_main:
             epoch, position = self.order.position(step)
             progress = {"epoch": epoch, "position": position, "seconds": self._elapsed()}
-            t = self.trainer
-            save_checkpoint(self.run, self.config, t.model, t.ema, t.optimizer, progress)
+            t, keep = self.trainer, self.train_config.keep
+            save_checkpoint(self.run, config, t.model, t.ema, t.optimizer, progress, keep)
+            self.config = config  # the last good checkpoint, should loss.png fail to write
             self.logs.checkpointed()
         distributed.barrier(self.info)
+        self.config = config
 
     def train(
         self,
@@ -144,10 +160,13 @@ class TrainSession:
     ) -> TrainResult:
         """Train to ``steps``, logging and checkpointing on the way.
 
-        A single-process run stopped by Ctrl-C or SIGTERM finishes the step it is in, writes
-        a checkpoint and then raises :class:`KeyboardInterrupt`, so resuming it loses
-        nothing. (Under torchrun the processes could stop at different steps: there, only
-        the regular checkpoints count.)
+        A single-process run stopped by Ctrl-C or SIGTERM finishes the step it is in (and the
+        checkpoint it is writing), writes a checkpoint and then raises
+        :class:`KeyboardInterrupt`, so resuming it loses nothing. (Under torchrun the
+        processes could stop at different steps: there, only the regular checkpoints count.)
+
+        :raises WriteError: a checkpoint or log could not be written (a full disk): one line
+            that also says which checkpoint is intact.
 
         :param on_step: called with the steps done after every step.
         :param on_log: called with every metrics row (on the main process).
@@ -158,23 +177,28 @@ class TrainSession:
         stop = StopRequest(enabled=self.info.world == 1)
         try:
             for step in range(self.config.step, cfg.steps):
+                # the step and the checkpoint after it run whole: a signal is acted on after
                 with stop.deferred():
                     window.losses.append(self.trainer.step(self._batch(step), step))
-                done = step + 1
-                if on_step is not None:
-                    on_step(done)
-                checkpoint = stop.requested or done % cfg.checkpoint_every == 0
-                checkpoint = checkpoint or done == cfg.steps
-                if done % cfg.log_every == 0 or checkpoint:
-                    row = self._log(window, done)
-                    last = row.loss
-                    if on_log is not None and self.info.is_main:
-                        on_log(row)
-                    if checkpoint:
-                        self._checkpoint(done)
-                    window = _Window(done)  # after the checkpoint: samples/s is training only
+                    done = step + 1
+                    if on_step is not None:
+                        on_step(done)
+                    checkpoint = stop.requested or done % cfg.checkpoint_every == 0
+                    checkpoint = checkpoint or done == cfg.steps
+                    if done % cfg.log_every == 0 or checkpoint:
+                        row = self._log(window, done)
+                        last = row.loss
+                        if on_log is not None and self.info.is_main:
+                            on_log(row)
+                        if checkpoint:
+                            self._checkpoint(done)
+                        window = _Window(done)  # after the checkpoint: samples/s is training's
                 if stop.requested:
                     raise KeyboardInterrupt(f"stopped after step {done}, checkpoint written")
+        except WriteError as exc:
+            error = WriteError(f"{exc}; {self._saved()}")
+            error.errno = exc.errno
+            raise error from None
         finally:
             if self.logs is not None:
                 self.logs.close()
@@ -194,8 +218,10 @@ def open_run(
     schedule: NoiseSchedule | None = None,
 ) -> TrainSession:
     """Plan the run (:func:`~mdcore.train.plan.plan_run`, whose parameters ``denoiser``,
-    ``preset``, ``options``, ``resume`` and ``schedule`` are), build or restore it, and write
-    config.json.
+    ``preset``, ``options``, ``resume`` and ``schedule`` are), build or restore it, remove
+    what killed writers left in the folder (every temp file: the caller holds the folder's
+    writer lock, :func:`mdcore.folder_lock.hold`, where another process could write it) and
+    write config.json.
 
     :param device: where to train; a bare ``cuda`` is this process's GPU under torchrun.
     :param tensorboard: also write TensorBoard event files to RUN/tensorboard.
@@ -206,7 +232,7 @@ def open_run(
         summary_writer_class()  # a missing package fails before the run folder is made
     info = distributed.from_env()
     device = distributed.process_device(info, torch.device(device))
-    config = plan_run(
+    plan = plan_run(
         data,
         run,
         denoiser=denoiser,
@@ -215,7 +241,7 @@ def open_run(
         resume=resume,
         schedule=schedule,
     )
-    return TrainSession(data, Path(run), config, device, info, tensorboard)
+    return TrainSession(data, Path(run), plan, device, info, tensorboard)
 
 
 def train(

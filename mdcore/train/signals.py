@@ -1,4 +1,5 @@
-"""Ctrl-C and SIGTERM during training: noted while a step runs, acted on between steps."""
+"""Ctrl-C and SIGTERM during training: noted while a step and the checkpoint after it run,
+acted on between steps."""
 
 from __future__ import annotations
 
@@ -9,8 +10,9 @@ from contextlib import contextmanager
 
 
 class StopRequest:
-    """SIGINT and SIGTERM, while a step runs, only note the request: a step cut off half-way
-    would leave weights, Adam's moments and the EMA out of step with each other.
+    """SIGINT and SIGTERM, while a step or a checkpoint write runs, only note the request: a
+    step cut off half-way would leave weights, Adam's moments and the EMA out of step with
+    each other, and a checkpoint cut off would be lost.
 
     :param enabled: catch the signals at all; they are caught only on the main thread
         (Python delivers signals there; elsewhere ``signal.signal`` is refused).

@@ -2,17 +2,24 @@
 
 from __future__ import annotations
 
+import errno
+import json
+import os
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
+from safetensors import SafetensorError
 
 from md_cli.main import build_cli
+from mdcore.folder_lock import hold
+from mdcore.train.checkpoint import load_checkpoint
 from mdcore.train.logs import read_metrics
-from mdcore.train.run_config import read_config
-from tests.mdcore.train.helpers import one_torch_thread, write_dataset
+from mdcore.train.run_folder import checkpoint_folder, read_config
+from tests.mdcore.train.helpers import flatten, one_torch_thread, write_dataset
 
 TINY = ["--denoiser", "unet3d", "--preset", "tiny", "--batch", "2", "--device", "cpu"]
 
@@ -46,23 +53,33 @@ def test_train_writes_a_run_and_resumes_it(cli, data, tmp_path):
         f"4 steps on cpu -> {run}" in result.output
     )
     assert "step 4: loss" in result.output
-    for name in (
+    assert f"training; checkpoint in {checkpoint_folder(run, 4)}\n" in result.output
+    assert sorted(p.name for p in run.iterdir()) == [
+        ".md-writer.lock",
+        "checkpoints",
         "config.json",
-        "model.safetensors",
-        "ema.safetensors",
-        "train_state.safetensors",
-        "train_state.json",
-        "metrics.csv",
         "loss.png",
-    ):
-        assert (run / name).is_file(), name
+        "metrics.csv",
+    ]
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [
+        "step-00000002",
+        "step-00000004",
+    ]
     assert (run / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert [row.step for row in read_metrics(run)] == [2, 4]  # --log-every 10, checkpoints
 
     again = invoke(cli, data, "--out", run, "--resume", "--steps", "6", "--log-every", "1")
     assert again.exit_code == 0, again.output
-    assert "resuming at step 4 unet3d (preset tiny)" in again.output
+    assert again.output.splitlines()[:2] == [
+        f"resuming from {checkpoint_folder(run, 4)} (step 4)",
+        f"training unet3d (preset tiny) on bcc-8: 3 records, batch 2 over 1 process(es), 6 "
+        f"steps on cpu -> {run}",
+    ]
     assert [row.step for row in read_metrics(run)] == [2, 4, 5, 6]
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [
+        "step-00000004",
+        "step-00000006",
+    ]  # --keep 2
     done = invoke(cli, data, "--out", run, "--resume")
     assert done.exit_code == 0 and "already at step 6; pass a larger --steps" in done.output
 
@@ -86,6 +103,14 @@ def error_line(result) -> str:
     assert result.exit_code == 1
     (line,) = result.output.strip().splitlines()
     return line
+
+
+def stopped_line(result) -> str:
+    """The one error line that ends a run that had started training."""
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+    lines = result.output.strip().splitlines()
+    assert lines[0].startswith("training ") and lines[-1].startswith("Error: ")
+    return lines[-1]
 
 
 def test_bad_input_is_one_error_line(cli, data, tmp_path):
@@ -161,3 +186,134 @@ def test_ctrl_c_ends_the_step_writes_a_checkpoint_and_says_how_to_go_on(
         "md: interrupted",
     ]
     assert read_config(run).step == 2
+
+
+# one writer, a full disk, damaged and old run folders ----------------------------------------
+
+
+def test_a_second_md_train_into_the_same_run_is_refused_naming_the_first(cli, data, tmp_path):
+    run = tmp_path / "run"
+    with hold(run, "md train"):  # what the first md train holds while it trains
+        line = error_line(invoke(cli, data, "--out", run, *TINY, "--steps", "2"))
+    assert line == (
+        f"Error: {run} is being written by another md (pid {os.getpid()}, md train); wait for "
+        f"it to end, or give another folder"
+    )
+    assert [p.name for p in run.iterdir()] == [".md-writer.lock"]
+    assert invoke(cli, data, "--out", run, *TINY, "--steps", "2").exit_code == 0  # a new run
+
+
+FULL = "Error while serializing: I/O error: No space left on device (os error 28)"
+
+
+@pytest.mark.parametrize(
+    "where, argument, error, failing",
+    [
+        # what safetensors raises on a real ENOSPC
+        ("mdcore.train.checkpoint.save_file", 1, SafetensorError(FULL), "ema.safetensors"),
+        ("mdcore.train.commit._write_new", 0, OSError(errno.ENOSPC, "no space"), "manifest.json"),
+        ("os.mkdir", 0, OSError(errno.EROFS, "read-only"), ""),
+    ],
+    ids=["safetensors", "json", "read-only"],
+)
+def test_a_full_disk_is_one_line_and_leaves_the_last_checkpoint_whole(
+    cli, data, tmp_path, monkeypatch, where, argument, error, failing
+):
+    """The write of step 4's checkpoint fails at ``failing`` (its folder: "")."""
+    module, name = where.rsplit(".", 1)
+    real = getattr(__import__(module, fromlist=[name]), name)
+
+    def fails(*args, **kwargs):
+        path = Path(args[argument])
+        folder = path.parent if failing else path
+        if folder.name.startswith(".step-00000004.") and path.name == (failing or path.name):
+            raise error
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(where, fails)
+    run = tmp_path / "run"
+    line = stopped_line(
+        invoke(cli, data, "--out", run, *TINY, "--steps", "6", "--checkpoint-every", "2")
+    )
+    fix = {
+        errno.ENOSPC: "the disk is full; free some space and rerun",
+        errno.EROFS: "the file system is read-only; choose another folder",
+    }[errno.ENOSPC if isinstance(error, SafetensorError) else error.errno]
+    target = checkpoint_folder(run, 4) / failing if failing else checkpoint_folder(run, 4)
+    assert line == (
+        f"Error: cannot write {target}: {fix}; the last good checkpoint (step 2) is intact in {run}"
+    )
+    monkeypatch.undo()
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["step-00000002"]
+    assert load_checkpoint(run).config.step == 2
+    resumed = invoke(cli, data, "--out", run, "--resume")
+    assert resumed.exit_code == 0 and f"resuming from {checkpoint_folder(run, 2)}" in resumed.output
+
+
+def test_resume_passes_over_a_damaged_checkpoint_saying_so_and_cleans_up(cli, data, tmp_path):
+    run = tmp_path / "run"
+    assert (
+        invoke(cli, data, "--out", run, *TINY, "--steps", "4", "--checkpoint-every", "2").exit_code
+        == 0
+    )
+    damaged = checkpoint_folder(run, 4)
+    listed = json.loads((damaged / "manifest.json").read_text())["files"]["model.safetensors"]
+    (damaged / "model.safetensors").write_bytes(b"\0" * 10)
+    killed = [
+        run / ".loss.png.0123456789abcdef.tmp",  # a temp file of a killed write
+        run / "checkpoints" / ".step-00000006.fedcba9876543210.tmp",  # a checkpoint's
+    ]
+    killed[0].write_bytes(b"half")
+    killed[1].mkdir()
+    (killed[1] / "model.safetensors").write_bytes(b"half")
+    result = invoke(cli, data, "--out", run, "--resume")
+    assert result.exit_code == 0, result.output
+    assert result.output.splitlines()[:2] == [
+        f"md train: {damaged} is damaged (model.safetensors has 10 bytes, its manifest says "
+        f"{listed['size']}); removed",
+        f"resuming from {checkpoint_folder(run, 2)} (step 2)",
+    ]
+    assert not any(path.exists() for path in killed)
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [
+        "step-00000002",
+        "step-00000004",
+    ]
+
+
+def test_keep_sets_how_many_checkpoints_stay(cli, data, tmp_path):
+    run = tmp_path / "run"
+    args = ("--steps", "6", "--checkpoint-every", "2", "--keep", "1")
+    assert invoke(cli, data, "--out", run, *TINY, *args).exit_code == 0
+    assert [p.name for p in (run / "checkpoints").iterdir()] == ["step-00000006"]
+    assert json.loads((run / "config.json").read_text())["train"]["keep"] == 1
+
+
+@pytest.mark.parametrize(
+    "text, problem",
+    [('{"step": 20}', "missing epoch, position, "), ("[]", "must be an object with keys step, ")],
+)
+def test_a_train_state_json_of_the_wrong_shape_in_an_old_run_is_one_line(
+    cli, data, tmp_path, text, problem
+):
+    run = tmp_path / "run"
+    args = ("--steps", "20", "--checkpoint-every", "20")
+    assert invoke(cli, data, "--out", run, *TINY, *args).exit_code == 0
+    old = flatten(run, tmp_path / "old")  # the layout the probe found a traceback in
+    (old / "train_state.json").write_text(text)
+    line = error_line(invoke(cli, data, "--out", old, "--resume", "--steps", "21"))
+    assert line.startswith(f"Error: {old / 'train_state.json'}: ") and problem in line
+
+
+def test_an_old_run_resumes_and_its_next_checkpoint_goes_into_checkpoints(cli, data, tmp_path):
+    run = tmp_path / "run"
+    assert invoke(cli, data, "--out", run, *TINY, "--steps", "2").exit_code == 0
+    old = flatten(run, tmp_path / "old")
+    before = {p.name: p.read_bytes() for p in old.glob("*.safetensors")}
+    result = invoke(cli, data, "--out", old, "--resume", "--steps", "3")
+    assert result.exit_code == 0, result.output
+    assert result.output.splitlines()[0] == f"resuming from {old} (step 2)"
+    assert [p.name for p in (old / "checkpoints").iterdir()] == ["step-00000003"]
+    assert before == {p.name: p.read_bytes() for p in old.glob("*.safetensors")}
+    top = json.loads((old / "config.json").read_text())  # the old checkpoint's step stays
+    assert top["step"] == 2 and top["train"]["steps"] == 3 and len(top["run_id"]) == 16
+    assert read_config(old).run_id == top["run_id"] and load_checkpoint(old).config.step == 3

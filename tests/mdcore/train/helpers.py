@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import json
+import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file
+from safetensors.torch import load_file, save_file
 
 import mdcore
 from mdcore.records.manifest import Manifest
 from mdcore.records.record import GridRecord, save_record
+from mdcore.train.manifest import MANIFEST, file_digest
+from mdcore.train.run_folder import CHECKPOINTS, step_folders
 
 
 def write_dataset(
@@ -61,10 +65,44 @@ def tensors(path: Path) -> dict[str, torch.Tensor]:
     return load_file(str(path))
 
 
+def newest(run: Path) -> Path:
+    """The folder of ``run``'s newest checkpoint."""
+    return step_folders(run)[0][1]
+
+
 def assert_same_files(a: Path, b: Path, names=("model", "ema", "train_state")) -> None:
-    """The checkpoints of runs ``a`` and ``b`` hold bit-identical tensors."""
+    """The checkpoint folders ``a`` and ``b`` hold bit-identical tensors."""
     for name in names:
         first, second = tensors(a / f"{name}.safetensors"), tensors(b / f"{name}.safetensors")
         assert first.keys() == second.keys()
         for key in first:
             assert torch.equal(first[key], second[key]), f"{name}: {key}"
+
+
+def rewrite(folder: Path, name: str, data: bytes) -> None:
+    """``folder/name`` replaced by ``data``, and the checkpoint's manifest made to list it:
+    a file changed as a checksum cannot tell."""
+    (folder / name).write_bytes(data)
+    manifest = json.loads((folder / MANIFEST).read_text())
+    manifest["files"][name] = file_digest(folder / name)
+    (folder / MANIFEST).write_text(json.dumps(manifest))
+
+
+def flatten(run: Path, to: Path) -> Path:
+    """``to``: ``run``'s newest checkpoint in the flat layout, as md wrote runs before
+    checkpoints/ and run ids: config.json with the step, the files beside it, each file's
+    metadata the step alone."""
+    folder = newest(run)
+    to.mkdir()
+    config = json.loads((folder / "config.json").read_text())
+    del config["run_id"]
+    (to / "config.json").write_text(json.dumps(config, indent=2))
+    state = json.loads((folder / "train_state.json").read_text())
+    del state["run_id"]
+    (to / "train_state.json").write_text(json.dumps(state, indent=2, sort_keys=True))
+    for name in ("model", "ema", "train_state"):
+        path = f"{name}.safetensors"
+        save_file(tensors(folder / path), str(to / path), metadata={"step": str(config["step"])})
+    shutil.copy(run / "metrics.csv", to / "metrics.csv")
+    assert not (to / CHECKPOINTS).exists()
+    return to

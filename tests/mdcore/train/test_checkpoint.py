@@ -1,97 +1,141 @@
-"""Run folders: what they hold, strict loading, and errors that name what does not match."""
+"""Run folders: what they hold, strict loading, files of another run or step refused, damaged
+checkpoints passed over, and the flat layout of older runs."""
 
 from __future__ import annotations
 
 import json
+import re
+import shutil
 
 import pytest
 import torch
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
+from mdcore.config import ConfigError
 from mdcore.errors import MdError
 from mdcore.train.checkpoint import CheckpointError, load_checkpoint
 from mdcore.train.data import GridDataset
-from mdcore.train.run_config import read_config
-from mdcore.train.session import train
-from tests.mdcore.train.helpers import write_dataset
+from mdcore.train.run_config import read_run_config
+from mdcore.train.run_folder import checkpoint_folder, read_config
+from mdcore.train.session import open_run, train
+from tests.mdcore.train.helpers import (
+    assert_same_files,
+    flatten,
+    newest,
+    rewrite,
+    tensors,
+    write_dataset,
+)
 
 TINY = {"steps": 4, "batch": 2, "warmup": 1, "checkpoint_every": 2, "log_every": 1}
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def data(tmp_path_factory):
+    return GridDataset.load(write_dataset(tmp_path_factory.mktemp("data")))
+
+
+@pytest.fixture(scope="module")
+def run(data, tmp_path_factory):
     """A 4-step tiny U-Net run, checkpointed at steps 2 and 4."""
     root = tmp_path_factory.mktemp("checkpoint")
-    data = GridDataset.load(write_dataset(root / "data"))
     seen = []
 
     def look(step):
         if step == 1:  # config.json comes before any checkpoint
-            seen.append(
-                (read_config(root / "run").step, (root / "run" / "model.safetensors").exists())
-            )
+            names = sorted(p.name for p in (root / "run").iterdir())
+            seen.append((read_run_config(root / "run").step, names))
 
     train(data, root / "run", denoiser="unet3d", preset="tiny", options=TINY, on_step=look)
-    assert seen == [(0, False)]
+    assert seen == [(0, ["config.json", "metrics.csv"])]
     return root / "run"
 
 
-def test_a_run_folder_holds_safetensors_and_json_only(run):
+def copy_run(run, to):
+    return shutil.copytree(run, to)
+
+
+def test_a_run_folder_holds_its_checkpoints_each_in_a_folder_of_safetensors_and_json(run):
     assert sorted(p.name for p in run.iterdir()) == [
+        "checkpoints",
         "config.json",
-        "ema.safetensors",
         "loss.png",
         "metrics.csv",
+    ]
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [
+        "step-00000002",
+        "step-00000004",
+    ]
+    folder = checkpoint_folder(run, 4)
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "config.json",
+        "ema.safetensors",
+        "manifest.json",
         "model.safetensors",
         "train_state.json",
         "train_state.safetensors",
     ]
-    config = json.loads((run / "config.json").read_text())
+    top = json.loads((run / "config.json").read_text())
+    assert "step" not in top and re.fullmatch(r"[0-9a-f]{16}", top["run_id"])
+    config = json.loads((folder / "config.json").read_text())
+    assert config == {**top, "step": 4}
     assert (config["denoiser"], config["preset"], config["grid"], config["resolution"]) == (
         "unet3d",
         "tiny",
         "bcc",
         8,
     )
-    assert config["step"] == 4 and config["train"]["steps"] == 4 and config["version"]
-    assert config["schedule"] == {
-        "kind": "linear",
-        "num_timesteps": 1000,
-        "beta_start": 1e-4,
-        "beta_end": 0.02,
-    }
-    state = json.loads((run / "train_state.json").read_text())
+    assert config["train"]["steps"] == 4 and config["train"]["keep"] == 2 and config["version"]
+    state = json.loads((folder / "train_state.json").read_text())
     # 4 records read 2 at a time: 4 steps are 2 epochs
     assert (state["step"], state["epoch"], state["position"], state["ema_updates"]) == (4, 2, 0, 4)
-    optimiser = load_file(str(run / "train_state.safetensors"))
+    assert state["run_id"] == top["run_id"]
+    optimiser = load_file(str(folder / "train_state.safetensors"))
     assert "state/conv_in.weight/exp_avg" in optimiser
     assert optimiser["state/conv_in.weight/step"].item() == 4
+    for name in ("model", "ema", "train_state"):
+        with safe_open(str(folder / f"{name}.safetensors"), framework="pt") as f:
+            assert f.metadata() == {"step": "4", "run_id": top["run_id"]}
 
 
-def test_load_checkpoint_gives_the_ema_or_the_raw_weights(run):
-    ema = load_file(str(run / "ema.safetensors"))
-    raw = load_file(str(run / "model.safetensors"))
+def test_the_manifest_lists_every_file_with_its_size_and_sha256(run):
+    import hashlib
+
+    folder = checkpoint_folder(run, 4)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert list(manifest) == ["run_id", "step", "files"]
+    assert manifest["run_id"] == read_run_config(run).run_id and manifest["step"] == 4
+    listed = {p.name for p in folder.iterdir()} - {"manifest.json"}
+    assert set(manifest["files"]) == listed
+    for name, entry in manifest["files"].items():
+        data = (folder / name).read_bytes()
+        assert entry == {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def test_load_checkpoint_gives_the_newest_checkpoint_with_the_ema_or_the_raw_weights(run):
+    folder = checkpoint_folder(run, 4)
+    ema, raw = tensors(folder / "ema.safetensors"), tensors(folder / "model.safetensors")
     averaged = load_checkpoint(run)
     assert averaged.config.describe() == "unet3d (preset tiny) on bcc-8"
+    assert averaged.config.step == 4 and read_config(run).step == 4
     assert averaged.grid.key == "bcc-8" and not averaged.model.training
     assert torch.equal(averaged.model.conv_in.weight, ema["conv_in.weight"])
     plain = load_checkpoint(run, ema=False).model
     assert torch.equal(plain.conv_in.weight, raw["conv_in.weight"])
     assert not torch.equal(raw["conv_in.weight"], ema["conv_in.weight"])
-
-
-def copy_run(run, to):
-    to.mkdir()
-    for path in run.iterdir():
-        (to / path.name).write_bytes(path.read_bytes())
-    return to
+    older = load_checkpoint(checkpoint_folder(run, 2))  # a checkpoint folder is a run too
+    assert older.config.step == 2
+    weights = tensors(checkpoint_folder(run, 2) / "ema.safetensors")["conv_in.weight"]
+    assert torch.equal(older.model.conv_in.weight, weights)
 
 
 def test_tensors_that_do_not_fit_the_network_name_the_first_key_and_both_shapes(run, tmp_path):
     edited = copy_run(run, tmp_path / "edited")
-    config = json.loads((edited / "config.json").read_text())
+    folder = checkpoint_folder(edited, 4)
+    config = json.loads((folder / "config.json").read_text())
     config["model"]["width"] = 16  # the network built from the config is now wider
-    (edited / "config.json").write_text(json.dumps(config))
+    rewrite(folder, "config.json", json.dumps(config).encode())
     with pytest.raises(CheckpointError) as error:
         load_checkpoint(edited)
     message = str(error.value)
@@ -99,13 +143,92 @@ def test_tensors_that_do_not_fit_the_network_name_the_first_key_and_both_shapes(
     assert "embed_time.mlp.0.weight is [32, 8] in the file but [64, 16] here" in message
 
 
-def test_a_missing_file_is_named(run, tmp_path):
+def test_a_damaged_newest_checkpoint_is_passed_over_with_a_warning(run, tmp_path):
     broken = copy_run(run, tmp_path / "broken")
-    (broken / "ema.safetensors").unlink()
-    with pytest.raises(CheckpointError, match=r"ema.safetensors is missing"):
+    (checkpoint_folder(broken, 4) / "ema.safetensors").unlink()
+    with pytest.warns(UserWarning) as warned:
+        checkpoint = load_checkpoint(broken)
+    assert checkpoint.config.step == 2
+    assert [str(w.message) for w in warned] == [
+        f"{checkpoint_folder(broken, 4)} is damaged (ema.safetensors is missing); loading an "
+        f"older checkpoint"
+    ]
+    (checkpoint_folder(broken, 2) / "model.safetensors").write_bytes(b"cut")
+    with pytest.warns(UserWarning), pytest.raises(CheckpointError, match=r"broken has no checkpo"):
         load_checkpoint(broken)
-    with pytest.raises(MdError, match=r"config.json is missing: .* is not a training run"):
-        load_checkpoint(tmp_path)
+
+
+def test_a_file_of_another_run_is_refused_naming_both_ids_and_the_file(data, run, tmp_path):
+    other = tmp_path / "other"
+    train(data, other, denoiser="unet3d", preset="tiny", options={**TINY, "seed": 1})
+    ours, theirs = read_run_config(run).run_id, read_run_config(other).run_id
+    assert ours != theirs
+    for name in ("model.safetensors", "ema.safetensors"):  # same size, same step
+        mixed = copy_run(run, tmp_path / f"mixed-{name}")
+        shutil.copy(checkpoint_folder(other, 4) / name, checkpoint_folder(mixed, 4) / name)
+        path = checkpoint_folder(mixed, 4) / name
+        line = (
+            f"{path} belongs to run {theirs} but the run is run {ours}: it was copied in from "
+            f"another run; put the run's own file back, or remove {path.parent}"
+        )
+        with pytest.raises(CheckpointError) as loading:
+            load_checkpoint(mixed, ema=name == "ema.safetensors")
+        with pytest.raises(CheckpointError) as resuming:
+            open_run(data, mixed, resume=True)
+        assert str(loading.value) == str(resuming.value) == line
+
+
+def test_a_swapped_file_of_the_run_itself_fails_its_sha256_on_resume(data, run, tmp_path):
+    swapped = copy_run(run, tmp_path / "swapped")
+    older, newer = checkpoint_folder(swapped, 2), checkpoint_folder(swapped, 4)
+    shutil.copy(older / "model.safetensors", newer / "model.safetensors")  # same size
+    with pytest.raises(CheckpointError, match=r"model.safetensors is from step 2 but .* step 4"):
+        load_checkpoint(swapped, ema=False)  # loading reads no digests, but the step
+    session = open_run(data, swapped, resume=True)
+    assert session.plan.start.folder == older
+    assert [str(d) for d in session.plan.passed] == [
+        f"{newer} is damaged (model.safetensors is not the file its manifest lists (another "
+        f"sha256))"
+    ]
+    assert not newer.exists()  # removed when the run was opened
+
+
+@pytest.mark.parametrize(
+    "edit, problem",
+    [
+        (lambda state: {"step": 20}, "missing epoch, position, seconds, ema_updates, param_gro"),
+        (lambda state: [], "the training state must be an object with keys step, epoch, "),
+        (lambda state: {**state, "step": "4"}, 'step is "4", expected an integer'),
+        (lambda state: {**state, "lr": 1}, "unknown training state key(s) lr; known: step, "),
+    ],
+    ids=["step-only", "list", "wrong-type", "unknown-key"],
+)
+def test_a_train_state_json_of_the_wrong_shape_is_one_line_naming_it(
+    data, run, tmp_path, edit, problem
+):
+    edited = copy_run(run, tmp_path / "edited")
+    folder = checkpoint_folder(edited, 4)
+    state = json.loads((folder / "train_state.json").read_text())
+    rewrite(folder, "train_state.json", json.dumps(edit(state)).encode())
+    with pytest.raises(ConfigError) as error:
+        open_run(data, edited, resume=True)
+    assert str(error.value).startswith(f"{folder / 'train_state.json'}: {problem}")
+    assert "\n" not in str(error.value)
+
+
+def test_a_manifest_that_does_not_parse_makes_its_checkpoint_damaged(run, tmp_path):
+    edited = copy_run(run, tmp_path / "edited")
+    folder = checkpoint_folder(edited, 4)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["files"]["model.safetensors"]["size"] = "big"
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.warns(UserWarning) as warned:
+        assert read_config(edited).step == 2
+    assert str(warned[0].message) == (
+        f"{folder} is damaged ({folder / 'manifest.json'}: files.model.safetensors="
+        f'{manifest["files"]["model.safetensors"]!r}: must be {{"size": bytes, "sha256": 64 '
+        f"hex digits}}); loading an older checkpoint"
+    )
 
 
 def test_a_run_path_that_is_no_run_folder_says_what_it_is(tmp_path):
@@ -114,19 +237,52 @@ def test_a_run_path_that_is_no_run_folder_says_what_it_is(tmp_path):
         load_checkpoint(tmp_path / "model.onnx")
     with pytest.raises(MdError, match=r"gone does not exist: give a training run"):
         load_checkpoint(tmp_path / "gone")
+    with pytest.raises(MdError, match=r"config.json is missing: .* is not a training run"):
+        load_checkpoint(tmp_path)
 
 
 def test_a_run_that_stopped_before_its_first_checkpoint_has_none(run, tmp_path):
-    young = copy_run(run, tmp_path / "young")
-    config = json.loads((young / "config.json").read_text())
-    (young / "config.json").write_text(json.dumps({**config, "step": 0}))
+    young = tmp_path / "young"
+    young.mkdir()
+    shutil.copy(run / "config.json", young / "config.json")
     with pytest.raises(CheckpointError, match=r"young has no checkpoint yet"):
         load_checkpoint(young)
 
 
-def test_files_of_different_steps_are_refused(run, tmp_path):
-    mixed = copy_run(run, tmp_path / "mixed")
-    tensors = load_file(str(mixed / "model.safetensors"))
-    save_file(tensors, str(mixed / "model.safetensors"), metadata={"step": "2"})
+# the flat layout of runs written before checkpoints/ -------------------------------------
+
+
+def test_a_flat_run_loads_as_before(run, tmp_path):
+    flat = flatten(run, tmp_path / "flat")
+    checkpoint = load_checkpoint(flat)
+    assert checkpoint.config.step == 4 and checkpoint.config.run_id == ""
+    ema = tensors(flat / "ema.safetensors")
+    assert all(torch.equal(v, ema[k]) for k, v in checkpoint.model.state_dict().items())
+    (flat / "model.safetensors").unlink()
+    with pytest.raises(CheckpointError, match=r"model.safetensors is missing"):
+        load_checkpoint(flat, ema=False)
+
+
+def test_flat_files_of_different_steps_are_refused(run, tmp_path):
+    mixed = flatten(run, tmp_path / "mixed")
+    save_file(tensors(mixed / "model.safetensors"), str(mixed / "model.safetensors"),
+              metadata={"step": "2"})  # fmt: skip
     with pytest.raises(CheckpointError, match=r"model.safetensors is from step 2 but .* step 4"):
         load_checkpoint(mixed, ema=False)
+
+
+def test_a_flat_run_resumes_exactly_into_checkpoints(data, run, tmp_path):
+    whole = tmp_path / "whole"
+    train(data, whole, denoiser="unet3d", preset="tiny", options={**TINY, "steps": 6})
+    flat = flatten(run, tmp_path / "flat")
+    before = {p.name: p.read_bytes() for p in flat.iterdir() if p.suffix == ".safetensors"}
+    session = open_run(data, flat, resume=True, options={"steps": 6})
+    assert session.plan.start.folder == flat and session.config.step == 4
+    session.train()
+    assert sorted(p.name for p in (flat / "checkpoints").iterdir()) == ["step-00000006"]
+    assert_same_files(checkpoint_folder(whole, 6), checkpoint_folder(flat, 6))
+    # the old checkpoint stays as it was, and the run got an id its new files carry
+    assert before == {p.name: p.read_bytes() for p in flat.iterdir() if p.suffix == ".safetensors"}
+    top = read_run_config(flat)
+    assert top.step == 4 and re.fullmatch(r"[0-9a-f]{16}", top.run_id)
+    assert read_config(flat).run_id == top.run_id and newest(flat).name == "step-00000006"

@@ -21,6 +21,7 @@ def test_it_round_trips_and_integers_become_floats():
         ({"batch": 0}, "batch=0: must be at least 1"),
         ({"warmup": -1}, "warmup=-1: must be at least 0"),
         ({"checkpoint_every": 0}, "checkpoint_every=0: must be at least 1"),
+        ({"keep": 0}, "keep=0: must be at least 1"),
         ({"seed": -2}, "seed=-2: must be 0 or more"),
         ({"lr": 0.0}, "lr=0.0: must be positive"),
         ({"grad_clip": -1.0}, "grad_clip=-1.0: must be positive"),

@@ -15,6 +15,7 @@ from mdcore.errors import FieldError
 from mdcore.train.checkpoint import load_checkpoint
 from mdcore.train.distributed import DistInfo
 from mdcore.train.logs import read_metrics
+from mdcore.train.run_folder import checkpoint_folder
 from mdcore.train.session import train
 from tests.mdcore.train.helpers import tensors
 
@@ -50,6 +51,6 @@ def test_two_gloo_processes_train_as_one_on_the_same_global_batch(data, tmp_path
     for a, b in zip(two, one, strict=True):
         assert a.loss == pytest.approx(b.loss, rel=1e-5)
     assert load_checkpoint(tmp_path / "two").config.step == 3
-    weights_two = tensors(tmp_path / "two" / "model.safetensors")
-    for key, value in tensors(tmp_path / "one" / "model.safetensors").items():
+    weights_two = tensors(checkpoint_folder(tmp_path / "two", 3) / "model.safetensors")
+    for key, value in tensors(checkpoint_folder(tmp_path / "one", 3) / "model.safetensors").items():
         assert F.l1_loss(weights_two[key], value) <= 1e-5 * (value.abs().mean() + 1e-8), key

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 
@@ -9,6 +10,7 @@ import pytest
 
 import mdcore
 from mdcore.errors import FieldError, MdError
+from mdcore.folder_lock import LOCK_NAME, hold
 from mdcore.train.data import GridDataset
 from mdcore.train.plan import plan_run
 from mdcore.train.run_config import write_config
@@ -16,16 +18,19 @@ from tests.mdcore.train.helpers import write_dataset
 
 
 def held(data, run, step=1, **kwargs):
-    """``run`` holding the gnn's tiny run at ``step`` (config.json only: planning reads no
-    weights)."""
-    config = plan_run(data, run, denoiser="gnn", preset="tiny", **kwargs).at_step(step)
+    """``run`` holding the gnn's tiny run at ``step``: config.json alone, the flat layout of
+    runs before checkpoints/ (planning reads no weights of it)."""
+    config = plan_run(data, run, denoiser="gnn", preset="tiny", **kwargs).config.at_step(step)
     run.mkdir()
     write_config(run, config)
     return config
 
 
 def test_a_new_run_takes_the_named_denoiser_its_preset_and_the_records_grid(data, tmp_path):
-    config = plan_run(data, tmp_path / "run", denoiser="unet3d", options={"batch": 2})
+    plan = plan_run(data, tmp_path / "run", denoiser="unet3d", options={"batch": 2})
+    config = plan.config
+    assert plan.own == config and plan.start is None and plan.passed == ()
+    assert re.fullmatch(r"[0-9a-f]{16}", config.run_id)
     unet = mdcore.get("denoiser", "unet3d").config_class
     assert (config.denoiser, config.preset) == ("unet3d", unet.DEFAULT_PRESET)
     assert config.model == unet.preset(unet.DEFAULT_PRESET).to_dict()
@@ -54,8 +59,10 @@ def test_an_unknown_denoiser_is_named_with_the_known_ones(data, tmp_path):
 def test_resuming_keeps_the_runs_values_and_sets_the_options_given(data, tmp_path):
     run = tmp_path / "run"
     before = held(data, run, options={"batch": 2, "lr": 1e-3, "steps": 4})
-    after = plan_run(data, run, resume=True, options={"steps": 9})
-    assert after.train == {**before.train, "steps": 9}
+    plan = plan_run(data, run, resume=True, options={"steps": 9})
+    after = plan.config
+    assert plan.start.folder == run and plan.start.step == 1 and plan.own == after
+    assert after.train == {**before.train, "steps": 9} and after.run_id == before.run_id
     assert (after.denoiser, after.preset, after.model, after.step) == (
         "gnn",
         "tiny",
@@ -101,7 +108,7 @@ def test_resume_with_another_denoiser_or_preset_names_both(data, tmp_path):
 def test_a_run_stopped_before_its_first_checkpoint_starts_again(data, tmp_path):
     run = tmp_path / "run"
     held(data, run, step=0, options={"steps": 3})
-    config = plan_run(data, run, denoiser="gnn", preset="tiny", options={"steps": 5})
+    config = plan_run(data, run, denoiser="gnn", preset="tiny", options={"steps": 5}).config
     assert config.step == 0 and config.train["steps"] == 5
 
 
@@ -122,3 +129,23 @@ def test_a_folder_of_other_files_is_refused(data, tmp_path):
     assert str(error.value) == (
         f"{tmp_path / 'junk'} exists and is not a training run; give another run folder"
     )
+
+
+def test_a_run_without_an_id_gets_one_when_it_is_resumed(data, tmp_path):
+    run = tmp_path / "run"
+    old = held(data, run)
+    write_config(run, dataclasses.replace(old, run_id=""))  # as md wrote runs before ids
+    plan = plan_run(data, run, resume=True)
+    assert re.fullmatch(r"[0-9a-f]{16}", plan.config.run_id) and plan.own.step == 1
+    assert plan.start.config.run_id == ""  # its checkpoint's files carry none
+
+
+def test_the_writer_lock_and_temp_files_of_a_killed_run_leave_a_folder_new(data, tmp_path):
+    run = tmp_path / "run"
+    with hold(run, "md train"):
+        (run / ".config.json.0123456789abcdef.tmp").write_text("{")
+        config = plan_run(data, run, denoiser="gnn", preset="tiny").config
+    assert config.step == 0 and sorted(p.name for p in run.iterdir()) == [
+        ".config.json.0123456789abcdef.tmp",
+        LOCK_NAME,
+    ]

@@ -13,7 +13,7 @@ from mdcore.train.checkpoint import load_checkpoint
 from mdcore.train.logs import read_metrics
 from mdcore.train.session import open_run, train
 from mdcore.train.step import Trainer
-from tests.mdcore.train.helpers import assert_same_files
+from tests.mdcore.train.helpers import assert_same_files, newest
 
 # learning ----------------------------------------------------------------------------------
 
@@ -85,7 +85,7 @@ def test_resuming_an_interrupted_run_gives_the_uninterrupted_weights_bit_for_bit
         assert model.conv_in.weight.is_contiguous(memory_format=torch.channels_last_3d)
     resumed.train()
 
-    assert_same_files(whole, cut)
+    assert_same_files(newest(whole), newest(cut))
     assert [r.loss for r in read_metrics(cut)] == [r.loss for r in read_metrics(whole)]
     assert [r.step for r in read_metrics(cut)] == list(range(1, 8))
 
@@ -115,10 +115,11 @@ def test_a_nan_loss_stops_and_leaves_the_last_good_checkpoint(data, tmp_path):
 
     def remember(step):
         if step == 3:  # after the checkpoint of step 2, which follows on_step(2)
-            digests.update({p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in files()})
+            digests.update(files())
 
     def files():
-        return sorted(p for p in run.iterdir() if p.suffix in (".safetensors", ".json"))
+        paths = sorted(p for p in run.rglob("*") if p.suffix in (".safetensors", ".json"))
+        return {str(p.relative_to(run)): hashlib.sha256(p.read_bytes()).hexdigest() for p in paths}
 
     with pytest.raises(MdError) as error:
         session.train(on_step=remember)
@@ -126,7 +127,7 @@ def test_a_nan_loss_stops_and_leaves_the_last_good_checkpoint(data, tmp_path):
         f"loss became nan at step 3; the last good checkpoint (step 2) is intact in {run} "
         f"(lower lr, or resume from it)"
     )
-    assert digests == {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in files()}
+    assert len(digests) == 7 and digests == files()
     checkpoint = load_checkpoint(run)
     assert checkpoint.config.step == 2
     assert all(torch.isfinite(p).all() for p in checkpoint.model.parameters())
