@@ -33,7 +33,12 @@ from mdcore.protocols import Extractor
 
 
 class Predictor(Protocol):
-    """The denoiser a pipeline calls, in its own kind of array."""
+    """The denoiser a pipeline calls, in its own kind of array.
+
+    A predictor may also have ``check_batch(batch, vertices)``, raising
+    :class:`~mdcore.errors.FieldError` for a batch the device cannot hold; the pipeline calls
+    it before the first batch of each larger size (the torch predictor measures its network).
+    """
 
     def __call__(self, x: Array, t: Array) -> Array:
         """eps [B, V, 4] predicted from x [B, V, 4] float32 at labels t [B] int64."""
@@ -116,6 +121,7 @@ class Pipeline:
         self.deform_scale = deform_scale
         self.config = config
         self.about = dict(about or {})
+        self._checked_batch = 1
 
     @classmethod
     def create(
@@ -291,6 +297,7 @@ class Pipeline:
     ) -> Array:
         """Grid states [B, V, 4] (SDFs ±1, the predictor's arrays) from the noises x_T and
         x_R [B, V, 4] of the two passes; every draw comes from ``streams``."""
+        self._check_batch(len(x_T))
         asarray = self.predictor.asarray
         held: dict[str, Any] = {}
         if condition is not None:
@@ -310,6 +317,14 @@ class Pipeline:
             progress=on_step,
             **held,
         )
+
+    def _check_batch(self, batch: int) -> None:
+        """The predictor's check of ``batch``, once for the largest batch yet: later batches of
+        a call are not larger, and memory the first one used stays cached."""
+        check = getattr(self.predictor, "check_batch", None)
+        if check is not None and batch > self._checked_batch:
+            check(batch, self.grid.num_verts)
+            self._checked_batch = batch
 
 
 def _batches(seeds: Iterable[int], size: int) -> Iterator[list[int]]:

@@ -7,6 +7,7 @@ sampler and extractor a caller names (or ``auto``) and builds the
 
 from __future__ import annotations
 
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ from mdcore import components
 from mdcore.diffusion.config import SampleConfig
 from mdcore.diffusion.denoiser import check_precision
 from mdcore.diffusion.pipeline import Pipeline
+from mdcore.memory import check_batch_bytes, host_free_bytes
 from mdcore.train.checkpoint import load_checkpoint
 
 
@@ -40,19 +42,88 @@ class TorchPredictor:
         torch.backends.cudnn.benchmark = self.device.type == "cuda"
         if self.device.type == "cuda":
             model.to(memory_format=torch.channels_last_3d)
+        self.network = model
         self.model = torch.compile(model) if compile else model
         self.precision = precision
+        self._shape_bytes: int | None = None
 
     def __call__(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         bf16 = self.precision == "bf16"
         with torch.no_grad(), torch.autocast(self.device.type, torch.bfloat16, enabled=bf16):
             return self.model(x, t).to(x.dtype)
 
+    def check_batch(self, batch: int, vertices: int) -> None:
+        """Check, before a call on ``batch`` shapes of ``vertices`` vertices, that the
+        device has free at least what the network's layers keep alive at that batch
+        (measured once, by one call at batch 1).
+
+        :raises FieldError: it has not; the message says how much is needed and free."""
+        if batch == 1:
+            return
+        free = _free_bytes(self.device)
+        if free is None:
+            return
+        if self._shape_bytes is None:
+            self._shape_bytes = self._live_bytes_a_shape(vertices)
+        check_batch_bytes(batch, self._shape_bytes, free, _device_name(self.device))
+
+    def _live_bytes_a_shape(self, vertices: int) -> int:
+        """The most bytes of layer outputs alive at once in one call at batch 1 (what the
+        layers keep, such as a U-Net's skips, and the tensors a layer reads and writes), found
+        by hooks on every layer: a call on B shapes needs at least B times this."""
+        alive: dict[int, tuple[weakref.ref, int]] = {}
+        peak = 0
+
+        def measure(module: torch.nn.Module, inputs: tuple, output: object) -> None:
+            nonlocal peak
+            outputs = output if isinstance(output, tuple) else (output,)
+            for tensor in (*inputs, *outputs):
+                if isinstance(tensor, torch.Tensor):
+                    storage = tensor.untyped_storage()
+                    alive[storage.data_ptr()] = (weakref.ref(tensor), storage.nbytes())
+            for key, (ref, _) in list(alive.items()):
+                if ref() is None:
+                    del alive[key]
+            peak = max(peak, sum(size for _, size in alive.values()))
+
+        leaves = [m for m in self.network.modules() if not any(m.children())]
+        hooks = [m.register_forward_hook(measure) for m in leaves]
+        x = torch.zeros(1, vertices, 4, device=self.device)
+        t = torch.zeros(1, dtype=torch.int64, device=self.device)
+        bf16 = self.precision == "bf16"
+        try:
+            # one call of a shape sampling never uses: no cuDNN autotuning for it
+            with (
+                torch.backends.cudnn.flags(enabled=True, benchmark=False),
+                torch.no_grad(),
+                torch.autocast(self.device.type, torch.bfloat16, enabled=bf16),
+            ):
+                self.network(x, t)
+        finally:
+            for hook in hooks:
+                hook.remove()
+        return peak
+
     def asarray(self, values: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(values)).to(self.device)
 
     def numpy(self, values: torch.Tensor) -> np.ndarray:
         return values.detach().cpu().numpy()
+
+
+def _free_bytes(device: torch.device) -> int | None:
+    """Bytes ``device`` can still allocate: the GPU's free memory and what torch's cache
+    holds unused, or the host's."""
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        return free + torch.cuda.memory_reserved(device) - torch.cuda.memory_allocated(device)
+    if device.type == "cpu":
+        return host_free_bytes()
+    return None
+
+
+def _device_name(device: torch.device) -> str:
+    return "the CPU" if device.type == "cpu" else str(device)
 
 
 def from_run(

@@ -256,3 +256,28 @@ def test_a_second_writer_into_one_out_is_refused_naming_the_first(cli, tiny_unet
         "sample); wait for it to end, or give another folder\n"
     )
     assert not (tmp_path / "out" / "samples.jsonl").exists()
+
+
+def test_a_batch_the_machine_cannot_hold_is_one_line_before_any_sample(
+    cli, tiny_unet_run, tmp_path, monkeypatch
+):
+    import mdcore.diffusion.torch_pipeline as torch_pipeline
+    from mdcore.diffusion.torch_pipeline import from_run
+
+    pipeline = from_run(tiny_unet_run)
+    shape = pipeline.predictor._live_bytes_a_shape(pipeline.grid.num_verts)
+    monkeypatch.setattr(torch_pipeline, "host_free_bytes", lambda: 3 * shape)
+    result = CliRunner().invoke(
+        cli,
+        ["sample", str(tiny_unet_run), "--out", str(tmp_path / "big"), "--device", "cpu"]
+        + ["--n", "8", "--batch", "8", "--steps", "2"],
+    )
+    assert result.exit_code == 1
+    line = result.output.splitlines()[-1]  # after the progress bar's 0%
+    assert line.startswith("Error: --batch 8: one network call on 8 shapes needs at least")
+    assert line.endswith("the CPU has free; at most 3")
+    assert (tmp_path / "big" / "samples.jsonl").read_text() == ""
+    assert not list((tmp_path / "big").rglob("*.obj"))
+    # the batch a call runs is what its seeds fill: --n 3 fits whatever --batch says
+    sample(cli, tiny_unet_run, tmp_path / "small", "--n", "3", "--batch", "8", "--steps", "2")
+    assert len((tmp_path / "small" / "samples.jsonl").read_text().splitlines()) == 3

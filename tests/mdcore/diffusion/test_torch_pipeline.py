@@ -77,3 +77,34 @@ def test_cuda_sampling_runs_the_unet_channels_last_with_the_same_eps():
     after = predict(x, t)
     # cuDNN's convolutions run in TF32 and pick other algorithms per layout
     assert (after - before).norm() <= 1e-2 * before.norm() and before.abs().max() > 0.01
+
+
+class Skip(torch.nn.Module):
+    """Three layers on [B, V, 4], the first's output kept for the last, as a U-Net's skip."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.first = torch.nn.Linear(4, 8)
+        self.second = torch.nn.Linear(8, 16)
+        self.third = torch.nn.Linear(16, 8)
+
+    def forward(self, x, t):
+        kept = self.first(x)
+        return self.third(self.second(kept)) + kept
+
+
+def test_the_batch_check_counts_the_layer_outputs_alive_at_once(monkeypatch):
+    import mdcore.diffusion.torch_pipeline as torch_pipeline
+
+    predictor = TorchPredictor(Skip())
+    vertices = 10
+    # at the third layer: x, the kept skip, the second's output and the third's, float32
+    assert predictor._live_bytes_a_shape(vertices) == vertices * (4 + 8 + 16 + 8) * 4
+    shape = vertices * 36 * 4
+    monkeypatch.setattr(torch_pipeline, "host_free_bytes", lambda: 5 * shape)
+    predictor.check_batch(5, vertices)
+    with pytest.raises(MdError, match=r"batch=6: .* at most 5$"):
+        predictor.check_batch(6, vertices)
+    monkeypatch.setattr(torch_pipeline, "host_free_bytes", lambda: None)
+    predictor.check_batch(10**9, vertices)  # where free memory is unknown, nothing is refused
+    assert not predictor.network.first._forward_hooks  # the measuring hooks are gone
