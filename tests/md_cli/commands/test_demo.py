@@ -9,6 +9,7 @@ from click.testing import CliRunner
 
 from md_cli.main import build_cli
 from mdcore.geometry.mesh_io import load_trimesh
+from mdcore.train.run_folder import checkpoint_folder, step_folders
 
 
 def png_size(path) -> tuple[int, int]:
@@ -46,7 +47,8 @@ def test_demo_from_scratch_runs_every_stage_and_prints_the_eval_table(tmp_path):
     result = invoke("demo", *args, "--out", out)
     assert result.exit_code == 0, result.output
     trained = json.loads((out / "run" / "config.json").read_text())
-    assert trained["step"] == 2 and trained["preset"] == "tiny"
+    assert trained["preset"] == "tiny"
+    assert step_folders(out / "run") == [(2, checkpoint_folder(out / "run", 2))]
     manifest = [json.loads(x) for x in (out / "grids" / "manifest.jsonl").read_text().splitlines()]
     train_files = {p.name for p in (out / "shapes").glob("*.obj")}
     assert {m["source"].rsplit("/", 1)[-1] for m in manifest} == train_files

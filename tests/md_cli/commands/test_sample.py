@@ -177,11 +177,11 @@ def interrupt_at_batch(monkeypatch, stop: int) -> None:
     finish = Pipeline._finish
     batches = []
 
-    def finish_or_stop(self, x):
+    def finish_or_stop(self, x, seeds):
         batches.append(len(x))
         if len(batches) > stop:
             raise KeyboardInterrupt
-        return finish(self, x)
+        return finish(self, x, seeds)
 
     monkeypatch.setattr(Pipeline, "_finish", finish_or_stop)
 
