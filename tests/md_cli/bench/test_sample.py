@@ -33,12 +33,14 @@ def test_time_sampling_times_every_step():
     calls = []
     model.register_forward_pre_hook(lambda module, args: calls.append(args[1]))
     laps = time_sampling(TorchPredictor(model), grid, "ddim", 5, 2, torch.device("cpu"))
-    # the warm-up's one call, then one lap per timed call
-    assert len(calls) == 6 and len(laps) == 5 and all(lap > 0 for lap in laps)
+    # the batch check's one call at batch 1 and the warm-up's one call (both untimed), then
+    # one lap per timed call
+    assert [len(t) for t in calls[:2]] == [1, 2]
+    assert len(calls) == 7 and len(laps) == 5 and all(lap > 0 for lap in laps)
     calls.clear()
     laps = time_sampling(TorchPredictor(model), grid, "ddim", 5, 2, torch.device("cpu"), True)
-    # with refinement: the warm-up's two passes of one step, then both passes' steps
-    assert len(calls) == 12 and len(laps) == 10 and all(lap > 0 for lap in laps)
+    # with refinement: the check, the warm-up's two passes of one step, then both passes' steps
+    assert len(calls) == 13 and len(laps) == 10 and all(lap > 0 for lap in laps)
 
 
 def test_bench_sample_needs_matching_steps():
