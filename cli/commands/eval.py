@@ -1,4 +1,5 @@
-"""``md eval``: MMD, COV, 1-NNA (CD and EMD) and JSD of generated shapes against references."""
+"""``md eval``: MMD, COV, 1-NNA (CD and EMD) and JSD of generated shapes against references,
+each with a bootstrap interval, and the share of valid generated meshes."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from md_cli.options import device_option
+from md_cli.options import SEED, device_option
 from md_cli.progress import shape_bar
 
 #: mdcore.eval.emd.EMD_METHODS, spelt out: that module imports torch, which md --help need not
@@ -23,68 +24,248 @@ EMD_METHODS = ("approx", "exact")
     default=2048,
     show_default=True,
     type=click.IntRange(1, 16384),
-    help="Points per shape: sampled by area on a mesh, drawn from a cloud (the EMD holds "
-    "points x points matrices).",
+    help="Points per shape: sampled by area on a mesh, drawn from a cloud (CD and JSD read "
+    "them all).",
 )
-@click.option("--json", "as_json", is_flag=True, help="Print the seven metrics as JSON.")
-@device_option
+@click.option(
+    "--emd-points",
+    default=128,
+    show_default=True,
+    type=click.IntRange(1, 16384),
+    help="Points of each shape the EMD matches (a random subset; at most --points): the "
+    "exact EMD is cubic in them.",
+)
 @click.option(
     "--emd",
-    type=click.Choice(EMD_METHODS),
-    default="approx",
+    type=click.Choice(("auto", *EMD_METHODS)),
+    default="auto",
     show_default=True,
     help="approx: an auction within 1% of the least matching, batched on --device; "
-    "exact: scipy's Hungarian method, on the CPU.",
+    "exact: scipy's Hungarian method, on the CPU; auto: exact on the CPU, else approx.",
 )
 @click.option(
-    "--seed", default=0, show_default=True, type=click.IntRange(0), help="Seed of the points."
+    "--draws",
+    default=3,
+    show_default=True,
+    type=click.IntRange(1, 64),
+    help="Independent point samplings of every shape: the value is their mean, the "
+    "interval spans them.",
 )
-def command(gen: Path, ref: Path, points: int, as_json: bool, device, emd: str, seed: int) -> None:
+@click.option(
+    "--bootstrap",
+    "replicates",
+    default=1000,
+    show_default=True,
+    type=click.IntRange(1, 100_000),
+    help="Bootstrap replicates of the 95% intervals (each resamples both sets' shapes).",
+)
+@click.option(
+    "--oracle",
+    type=click.Path(path_type=Path),
+    help="A second set of real shapes (held out, as many as GEN) scored against REF alike: "
+    "what a model that reproduced its data would reach.",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print the metrics and settings as JSON.")
+@device_option
+@click.option(
+    "--seed",
+    default=0,
+    show_default=True,
+    type=SEED,
+    help="Seed of the points and of the bootstrap.",
+)
+def command(
+    gen: Path,
+    ref: Path,
+    points: int,
+    emd_points: int,
+    emd: str,
+    draws: int,
+    replicates: int,
+    oracle: Path | None,
+    as_json: bool,
+    device,
+    seed: int,
+) -> None:
     """Compare the generated shapes in GEN with the reference shapes in REF.
 
     Prints MMD, COV and 1-NNA under the Chamfer distance and under EMD, and JSD, as
     PointFlow and MeshDiffusion report them: MMD-CD x10^3, MMD-EMD x10^2, COV and 1-NNA in
     %, JSD x10^3 (docs/eval.md defines each). Lower MMD and JSD are better, COV higher,
-    1-NNA closer to 50%.
+    1-NNA closer to 50%. Each comes with a 95% interval: a bootstrap over the shapes of
+    both sets and over --draws point samplings, so that two models whose intervals overlap
+    are not told apart. For GEN's meshes, the share that are valid samples: watertight, one
+    component holding 95% of the area, inside the grid's [-0.5, 0.5]^3.
 
     GEN and REF are folders, searched recursively, of meshes (.obj .off .ply .stl .glb
     .gltf) and .npy point clouds of shape [N, 3]; other files are skipped, so the folder md
     sample wrote can be GEN as it is. Every shape is centred on its bounding box and scaled
     to longest side 1, then a mesh is sampled by area and a cloud subsampled to --points.
-    The same --seed draws the points of both folders.
+    The same --seed draws the points of all folders.
 
-    --emd exact costs about a second a pair at 2048 points (cubic in --points), and there
-    are about (N_gen + N_ref)^2 / 2 pairs: keep it to a few dozen shapes a side.
+    100 + 100 shapes at the defaults took 5.5 minutes on a busy 2-core CPU (docs/eval.md),
+    the Chamfer distances at 2048 points most of it: fewer --points or --draws, or --device
+    cuda, go faster; --oracle adds about as much again.
 
     \b
     Example:
-      md sample runs/chairs --n 64 --out samples
-      md eval samples chairs --device cuda
-      md eval samples chairs --points 512 --emd exact --json
+      md sample runs/chairs --n 100 --out samples
+      md eval samples chairs-test --oracle chairs-oracle
+      md eval samples chairs-test --device cuda --json > metrics.json
+      md eval samples chairs-test --points 512 --draws 1 --bootstrap 200
     """
-    from mdcore.eval.generative import SCALES, evaluate
-    from mdcore.eval.shapes import find_shapes, load_shapes
+    from mdcore.eval.shapes import find_shapes
 
-    gen_paths, ref_paths = find_shapes(gen), find_shapes(ref)
-    with shape_bar(len(gen_paths) + len(ref_paths), "load") as bar:
-        gen_clouds = load_shapes(gen_paths, points, seed=seed, on_shape=lambda: bar.update(1))
-        ref_clouds = load_shapes(ref_paths, points, seed=seed, on_shape=lambda: bar.update(1))
-    total = len(gen_paths) + len(ref_paths)
-    with shape_bar(total, "eval") as bar:
-        metrics = evaluate(
-            gen_clouds,
-            ref_clouds,
-            emd=emd,
-            device=device,
-            on_progress=lambda share: bar.update(share * total),
-        ).as_dict()
+    sets = {"gen": find_shapes(gen), "ref": find_shapes(ref)}
+    if oracle is not None:
+        sets["oracle"] = find_shapes(oracle)
+        _warn_of_sizes(len(sets["oracle"]), len(sets["gen"]))
+    emd_points = min(emd_points, points)
+    if emd == "auto":  # scipy's solver beats the auction on the CPU (docs/eval.md)
+        emd = "exact" if device.type == "cpu" else "approx"
+    clouds, found = _load(sets, points, draws, seed)
+    intervals = _intervals(clouds, emd, emd_points, device, replicates, seed)
+    valid = _valid(found, replicates, seed)
+    settings = {
+        "points": points,
+        "emd": emd,
+        "emd_points": emd_points,
+        "draws": draws,
+        "bootstrap": replicates,
+        "seed": seed,
+        "level": 0.95,
+    }
+    sizes = {name: len(paths) for name, paths in sets.items()}
     if as_json:
-        click.echo(json.dumps(metrics, indent=2))
+        click.echo(json.dumps(_as_json(settings, sizes, intervals, valid), indent=2))
         return
+    _print_table(settings, sizes, intervals, valid)
+
+
+def _warn_of_sizes(oracle: int, gen: int) -> None:
+    """Say so when the oracle set is not GEN's size: COV and 1-NNA move with the set size
+    (fewer references per generated shape, fewer neighbours), so only an oracle of GEN's
+    size is the bar GEN's row should reach."""
+    if oracle != gen:
+        click.echo(
+            f"Warning: --oracle holds {oracle} shapes and GEN {gen}: COV and 1-NNA depend on "
+            "the set size, so the oracle's are comparable only at GEN's size",
+            err=True,
+        )
+
+
+def _load(sets: dict[str, list[Path]], points: int, draws: int, seed: int):
+    """``(name -> [K, N, P, 3] clouds, the failures of each of GEN's meshes)``."""
+    from mdcore.eval.shapes import draw_seeds, load_draws
+    from mdcore.eval.validity import failures
+
+    found: list[tuple[str, ...]] = []
+    clouds = {}
+    with shape_bar(sum(map(len, sets.values())), "load") as bar:
+        for name, paths in sets.items():
+            on_mesh = (lambda _path, mesh: found.append(failures(mesh))) if name == "gen" else None
+            clouds[name] = load_draws(
+                paths,
+                points,
+                draw_seeds(seed, draws),
+                on_shape=lambda: bar.update(1),
+                on_mesh=on_mesh,
+            )
+    return clouds, found
+
+
+def _intervals(clouds, emd: str, emd_points: int, device, replicates: int, seed: int):
+    """name -> metric -> Interval for GEN (and the oracle) against REF."""
+    from tqdm import tqdm
+
+    from mdcore.eval.bootstrap import metric_intervals
+    from mdcore.eval.generative import draw_distances
+
+    others = {name: c for name, c in clouds.items() if name != "ref"}
+    shapes = sum(c.shape[1] for c in clouds.values())
+    with shape_bar(shapes, "distances") as bar:
+        found = draw_distances(
+            clouds["ref"],
+            others,
+            emd=emd,
+            emd_points=emd_points,
+            device=device,
+            on_progress=lambda share: bar.update(share * shapes),
+        )
+    out = {}
+    with tqdm(
+        total=replicates * len(found), desc="bootstrap", unit="replicate", mininterval=0.5
+    ) as bar:
+        for name, draws in found.items():
+            out[name] = metric_intervals(
+                draws, replicates, seed, on_replicate=lambda: bar.update(1)
+            )
+    return out
+
+
+def _valid(found: list[tuple[str, ...]], replicates: int, seed: int):
+    """The ValidShare of GEN's meshes; None when GEN holds point clouds only."""
+    from mdcore.eval.validity import valid_share
+
+    return valid_share(found, replicates, seed) if found else None
+
+
+def _as_json(settings: dict, sizes: dict, intervals: dict, valid) -> dict:
+    """The --json object (docs/eval.md, Output)."""
+
+    def metrics(name: str) -> dict | None:
+        if name not in intervals:
+            return None
+        return {key: iv.as_dict() for key, iv in intervals[name].items()}
+
+    return {
+        "settings": settings,
+        "shapes": {"gen": sizes["gen"], "ref": sizes["ref"], "oracle": sizes.get("oracle")},
+        "metrics": metrics("gen"),
+        "oracle": metrics("oracle"),
+        "valid": None if valid is None else _valid_as_json(valid),
+    }
+
+
+def _valid_as_json(valid) -> dict:
+    return {
+        "count": valid.count,
+        "meshes": valid.total,
+        "share": valid.share.scaled(100).as_dict(),  # in %, as COV
+        "failures": valid.failed,
+    }
+
+
+def _print_table(settings: dict, sizes: dict, intervals: dict, valid) -> None:
+    from mdcore.eval.generative import SCALES
+
+    oracle = f" (oracle: {sizes['oracle']})" if "oracle" in sizes else ""
     click.echo(
-        f"{len(gen_paths)} generated vs {len(ref_paths)} reference shapes, "
-        f"{points} points each, EMD {emd}"
+        f"{sizes['gen']} generated vs {sizes['ref']} reference shapes{oracle}, "
+        f"{settings['points']} points each (EMD: {settings['emd_points']} of them, "
+        f"{settings['emd']}), {settings['draws']} draws, {settings['bootstrap']} bootstrap "
+        f"replicates, seed {settings['seed']}"
     )
-    click.echo(f"{'metric':<8} {'value':>9}  scale")
-    for name, value in metrics.items():
-        click.echo(f"{name:<8} {value:>9.3f}  {SCALES[name][1]}")
+    head = f"{'metric':<10} {'value':>9}  {'95% interval':<22}"
+    if "oracle" in intervals:
+        head += f" {'oracle':>9}  {'95% interval':<22}"
+    click.echo(head + " scale")
+    for key, iv in intervals["gen"].items():
+        row = f"{key:<10} {_cell(iv)}"
+        if "oracle" in intervals:
+            row += f" {_cell(intervals['oracle'][key])}"
+        click.echo(f"{row} {SCALES[key][1]}")
+    if valid is None:
+        return
+    row = f"{'valid':<10} {_cell(valid.share.scaled(100))}"
+    if "oracle" in intervals:
+        row += " " * 34
+    click.echo(f"{row} %  ({valid.count} of {valid.total} meshes)")
+    for kind, count in valid.failed.items():
+        click.echo(f"{kind:<10} {count:>9}")
+
+
+def _cell(iv) -> str:
+    """A value and its interval, as the table's columns: 9 + 2 + 22 characters."""
+    interval = f"[{iv.low:.3f}, {iv.high:.3f}]"
+    return f"{iv.value:>9.3f}  {interval:<22}"

@@ -30,10 +30,15 @@ def emd_exact(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """EMD of each pair by the Hungarian method (scipy, on the CPU, float64):
     ``x``, ``y`` [B, P, 3] -> [B]. Cubic in P: about a second a pair at P = 2048."""
     from scipy.optimize import linear_sum_assignment
+    from scipy.spatial.distance import cdist
 
     costs = []
-    for p, q in zip(x.detach().cpu().double(), y.detach().cpu().double(), strict=True):
-        cost = torch.cdist(p, q, compute_mode="donot_use_mm_for_euclid_dist").numpy()
+    for p, q in zip(
+        x.detach().cpu().double().numpy(), y.detach().cpu().double().numpy(), strict=True
+    ):
+        # scipy's cdist, not torch's: one small matrix a pair, where torch's thread pool costs
+        # more than the work (4x on a busy 2-core machine)
+        cost = cdist(p, q)
         rows, cols = linear_sum_assignment(cost)
         costs.append(cost[rows, cols].mean())
     return torch.tensor(costs, dtype=torch.float64)

@@ -5,7 +5,11 @@ Each shape is normalised first (:func:`normalise`): its bounding box centred at 
 and scaled, alike on all axes, to a longest side of 1, so that it lies inside
 [-0.5, 0.5]^3. A mesh has its vertices normalised (the box of the vertices its faces use),
 then is sampled uniformly by area; a cloud is normalised whole, then subsampled without
-replacement.
+replacement. Either way a shape's points come in random order, so that any prefix of them is
+a uniform random subset (``md eval`` matches the first ``--emd-points`` of them by EMD).
+
+A folder can be drawn several times at once (:func:`load_draws`): each file is read once
+and sampled by one generator per draw.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import numpy as np
 import torch
 
 from mdcore.errors import FieldError, MdError, one_line
+from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.mesh_io import READ_FORMATS, load_mesh
 from mdcore.geometry.surface_points import sample_surface_faces
 
@@ -70,6 +75,15 @@ def find_shapes(folder: str | Path) -> list[Path]:
     return found
 
 
+def draw_seeds(seed: int, draws: int) -> list[int]:
+    """The point seeds of ``draws`` draws under ``seed``: draw 0 is ``seed`` itself (the draw
+    ``seed`` alone gives), draw k > 0 a 32-bit hash of (seed, k) by numpy's SeedSequence.
+    (torch's CPU generator keeps only the seed's low 32 bits, so ``seed + k * 2^32`` would
+    repeat draw 0.)"""
+    hashed = [int(np.random.SeedSequence([seed, k]).generate_state(1)[0]) for k in range(1, draws)]
+    return [seed, *hashed]
+
+
 def load_shapes(
     paths: Sequence[Path],
     points: int,
@@ -78,7 +92,7 @@ def load_shapes(
     on_shape: Callable[[], None] | None = None,
 ) -> torch.Tensor:
     """The shape files ``paths`` (see :func:`find_shapes`) as normalised clouds:
-    [N, points, 3] float32.
+    [N, points, 3] float32 (one draw of :func:`load_draws`).
 
     One generator seeded with ``seed`` draws for the shapes in order, so the same files and
     seed give the same clouds (a folder compared with itself gives identical sets).
@@ -87,31 +101,71 @@ def load_shapes(
     :raises FieldError: ``points``, more than a cloud holds (naming the file).
     :raises MdError: naming the file: unreadable, no faces, not [N, 3].
     """
-    generator = torch.Generator().manual_seed(seed)
-    clouds = []
+    return load_draws(paths, points, [seed], on_shape=on_shape)[0]
+
+
+def load_draws(
+    paths: Sequence[Path],
+    points: int,
+    seeds: Sequence[int],
+    *,
+    on_shape: Callable[[], None] | None = None,
+    on_mesh: Callable[[Path, Mesh], None] | None = None,
+) -> torch.Tensor:
+    """``len(seeds)`` independent point draws of the shape files ``paths``:
+    [K, N, points, 3] float32, draw k equal to ``load_shapes(paths, points, seed=seeds[k])``.
+
+    Each file is read once (a mesh of a sample set takes longer to read than to sample).
+
+    :param on_shape: called after each shape.
+    :param on_mesh: called with each mesh file's path and its mesh as read, in the file's
+        own coordinates (md eval checks the samples' validity there).
+    :raises FieldError: ``points``, more than a cloud holds (naming the file).
+    :raises MdError: naming the file: unreadable, no faces, not [N, 3].
+    """
+    generators = [torch.Generator().manual_seed(seed) for seed in seeds]
+    shapes = []
     for path in paths:
-        clouds.append(shape_points(path, points, generator))
+        shape = read_shape(path, points)
+        if on_mesh is not None and isinstance(shape, Mesh):
+            on_mesh(path, shape)
+        shapes.append(torch.stack([draw_points(shape, points, g) for g in generators]))
         if on_shape is not None:
             on_shape()
-    return torch.stack(clouds)
+    return torch.stack(shapes, 1)
 
 
-def shape_points(path: Path, points: int, generator: torch.Generator) -> torch.Tensor:
-    """[points, 3] float32 of one shape file, normalised: a mesh sampled by area, or a
-    ``.npy`` cloud subsampled without replacement (taken whole when it has ``points``)."""
+def read_shape(path: Path, points: int) -> Mesh | torch.Tensor:
+    """One shape file as read: a mesh in its file's coordinates, or a ``.npy`` cloud
+    normalised, [M, 3] float32 with M >= ``points``.
+
+    :raises FieldError: ``points``, more than the cloud holds.
+    :raises MdError: naming the file: unreadable, no faces, not [N, 3].
+    """
     if path.suffix.lower() == ".npy":
-        return _cloud_points(path, points, generator)
-    return _mesh_points(path, points, generator)
+        return _read_cloud(path, points)
+    return load_mesh(path, normalize=False)
 
 
-def _mesh_points(path: Path, points: int, generator: torch.Generator) -> torch.Tensor:
-    mesh = load_mesh(path, normalize=False)
+def draw_points(
+    shape: Mesh | torch.Tensor, points: int, generator: torch.Generator
+) -> torch.Tensor:
+    """[points, 3] float32 in random order from a shape :func:`read_shape` gave: a mesh
+    normalised and sampled by area, a cloud's points drawn without replacement."""
+    if isinstance(shape, Mesh):
+        return _mesh_points(shape, points, generator)
+    # a permutation even of a cloud taken whole: its file order may be anything (sorted,
+    # scan lines), and the EMD reads a prefix as a random subset
+    return shape[torch.randperm(len(shape), generator=generator)[:points]]
+
+
+def _mesh_points(mesh: Mesh, points: int, generator: torch.Generator) -> torch.Tensor:
     # the box of the vertices faces use: a stray unreferenced vertex must not shrink the shape
     centre, scale = bounding_box_frame(mesh.verts[mesh.faces.unique()])
     return sample_surface_faces((mesh.verts - centre) * scale, mesh.faces, points, generator)[0]
 
 
-def _cloud_points(path: Path, points: int, generator: torch.Generator) -> torch.Tensor:
+def _read_cloud(path: Path, points: int) -> torch.Tensor:
     with path.open("rb") as file:
         start = file.read(len(NPY_MAGIC))
     if start != NPY_MAGIC:  # numpy would take it for a pickle and say that
@@ -136,9 +190,6 @@ def _cloud_points(path: Path, points: int, generator: torch.Generator) -> torch.
             f"{path}: {len(array)} points, fewer than asked for; ask for {len(array)} or fewer",
         )
     try:
-        cloud = normalise(torch.as_tensor(array, dtype=torch.float64)).float()
+        return normalise(torch.as_tensor(array, dtype=torch.float64)).float()
     except MdError as exc:
         raise MdError(f"{path}: {exc}") from None
-    if len(cloud) > points:
-        cloud = cloud[torch.randperm(len(cloud), generator=generator)[:points]]
-    return cloud

@@ -1,4 +1,5 @@
-"""``md eval``: metrics of mesh and cloud folders as JSON or a table, one-line errors."""
+"""``md eval``: metrics with intervals, the valid share and the oracle, of mesh and cloud folders
+as JSON or a table; one-line errors."""
 
 from __future__ import annotations
 
@@ -12,7 +13,8 @@ from click.testing import CliRunner
 from md_cli.main import build_cli
 from mdcore.geometry.mesh_io import save_mesh
 
-KEYS = {"mmd_cd", "mmd_emd", "cov_cd", "cov_emd", "nna_cd", "nna_emd", "jsd"}
+KEYS_IN_ORDER = ["mmd_cd", "mmd_emd", "cov_cd", "cov_emd", "nna_cd", "nna_emd", "jsd"]
+KEYS = set(KEYS_IN_ORDER)
 
 
 @pytest.fixture(scope="module")
@@ -38,37 +40,164 @@ def mesh_folders(tmp_path):
     return gen, ref
 
 
-def test_mesh_folders_give_the_seven_metrics_as_json(md, mesh_folders):
+#: quick settings: the bootstrap and the draws are cheap, but tests run many
+QUICK = ("--points", "64", "--bootstrap", "50", "--draws", "2", "--device", "cpu")
+
+
+def test_mesh_folders_give_the_seven_metrics_with_intervals_as_json(md, mesh_folders):
     gen, ref = mesh_folders
-    result = md("eval", gen, ref, "--points", "64", "--json", "--device", "cpu")
+    result = md("eval", gen, ref, *QUICK, "--json")
     assert result.exit_code == 0, result.output
-    metrics = json.loads(result.stdout)
-    assert set(metrics) == KEYS
-    assert all(np.isfinite(v) for v in metrics.values())
-    assert 0 <= metrics["cov_cd"] <= 100 and metrics["nna_emd"] > 50  # boxes are not balls
+    out = json.loads(result.stdout)
+    assert set(out) == {"settings", "shapes", "metrics", "oracle", "valid"}
+    assert out["settings"] == {
+        "points": 64,
+        "emd": "exact",  # auto on the CPU
+        "emd_points": 64,  # at most --points
+        "draws": 2,
+        "bootstrap": 50,
+        "seed": 0,
+        "level": 0.95,
+    }
+    assert out["shapes"] == {"gen": 3, "ref": 4, "oracle": None}
+    metrics = out["metrics"]
+    assert set(metrics) == KEYS and out["oracle"] is None
+    for key, entry in metrics.items():
+        assert set(entry) == {"value", "low", "high"}
+        assert all(np.isfinite(v) for v in entry.values()), key
+        assert entry["low"] <= entry["value"] <= entry["high"], key
+    assert 0 <= metrics["cov_cd"]["value"] <= 100 and metrics["nna_emd"]["value"] > 50
+    # boxes are valid samples (watertight, one part, inside [-0.5, 0.5]^3)
+    assert out["valid"] == {
+        "count": 3,
+        "meshes": 3,
+        "share": {"value": 100.0, "low": 100.0, "high": 100.0},
+        "failures": {"open": 0, "fragmented": 0, "outside": 0},
+    }
+
+
+def test_the_same_seed_gives_the_same_numbers(md, mesh_folders):
+    gen, ref = mesh_folders
+    first, again = (md("eval", gen, ref, *QUICK, "--json").stdout for _ in range(2))
+    assert first == again
+    other = json.loads(md("eval", gen, ref, *QUICK, "--json", "--seed", "1").stdout)
+    assert other["metrics"] != json.loads(first)["metrics"]
 
 
 def test_a_folder_against_itself_and_the_table(md, mesh_folders):
     gen, _ = mesh_folders
-    result = md("eval", gen, gen, "--points", "64", "--device", "cpu")
+    result = md("eval", gen, gen, *QUICK)
     assert result.exit_code == 0, result.output
-    assert "3 generated vs 3 reference shapes, 64 points each, EMD approx" in result.stdout
-    rows = {line.split()[0]: line.split()[1:] for line in result.stdout.splitlines()[2:]}
-    assert set(rows) == KEYS
-    assert rows["mmd_cd"] == ["0.000", "x10^3"] and rows["cov_emd"] == ["100.000", "%"]
+    lines = result.stdout.splitlines()
+    assert lines[0] == (
+        "3 generated vs 3 reference shapes, 64 points each (EMD: 64 of them, exact), "
+        "2 draws, 50 bootstrap replicates, seed 0"
+    )
+    assert lines[1].split() == ["metric", "value", "95%", "interval", "scale"]
+    rows = {line.split()[0]: line.split()[1:] for line in lines[2:]}
+    assert list(rows) == [*KEYS_IN_ORDER, "valid", "open", "fragmented", "outside"]
+    assert rows["mmd_cd"][0] == "0.000" and rows["mmd_cd"][-1] == "x10^3"
+    assert rows["cov_emd"][0] == "100.000" and rows["cov_emd"][-1] == "%"
+    assert rows["valid"][:4] == ["100.000", "[100.000,", "100.000]", "%"]
+    assert " ".join(rows["valid"][4:]) == "(3 of 3 meshes)"
+    assert rows["open"] == rows["fragmented"] == rows["outside"] == ["0"]
 
 
-def test_npy_clouds_and_exact_emd(md, tmp_path):
+def test_the_valid_share_counts_each_failure_of_hand_made_meshes(md, tmp_path):
+    """A closed box is valid; a box minus a face is open; a box with a far small box holding
+    10% of the area is fragmented; a box reaching x = 0.6 is outside the grid."""
+    gen, ref = tmp_path / "gen", tmp_path / "ref"
+    closed = trimesh.creation.box((0.8, 0.8, 0.8))
+    main = trimesh.creation.box((0.5, 0.5, 0.5)).apply_translation((-0.15, 0, 0))
+    side = np.sqrt(main.area / 9 / 6)
+    small = trimesh.creation.box((side,) * 3).apply_translation((0.3, 0, 0))
+    save_mesh(closed, gen / "closed.obj")
+    save_mesh(trimesh.Trimesh(closed.vertices, closed.faces[1:]), gen / "open.obj")
+    save_mesh(trimesh.util.concatenate([main, small]), gen / "fragmented.obj")
+    save_mesh(trimesh.creation.box((1.2, 0.5, 0.5)), gen / "outside.obj")
+    for i in range(3):
+        save_mesh(trimesh.creation.icosphere(1).apply_scale(0.3 + 0.05 * i), ref / f"{i}.obj")
+    result = md("eval", gen, ref, *QUICK, "--json")
+    assert result.exit_code == 0, result.output
+    valid = json.loads(result.stdout)["valid"]
+    assert (valid["count"], valid["meshes"]) == (1, 4)
+    assert valid["share"]["value"] == 25.0
+    assert valid["share"]["low"] <= 25.0 <= valid["share"]["high"]
+    assert valid["failures"] == {"open": 1, "fragmented": 1, "outside": 1}
+    table = md("eval", gen, ref, *QUICK).stdout.splitlines()
+    rows = {line.split()[0]: line.split()[1:] for line in table[2:]}
+    assert rows["valid"][0] == "25.000" and " ".join(rows["valid"][4:]) == "(1 of 4 meshes)"
+    assert rows["open"] == rows["fragmented"] == rows["outside"] == ["1"]
+
+
+def test_the_oracle_is_scored_against_the_references_alike(md, mesh_folders, tmp_path):
+    gen, ref = mesh_folders
+    oracle = tmp_path / "oracle"
+    for i in range(3):
+        save_mesh(
+            trimesh.creation.icosphere(1).apply_scale((1.0, 0.6 + 0.2 * i, 1.0)),
+            oracle / f"{i}.ply",
+        )
+    out = json.loads(md("eval", gen, ref, *QUICK, "--oracle", oracle, "--json").stdout)
+    assert out["shapes"] == {"gen": 3, "ref": 4, "oracle": 3}
+    assert set(out["oracle"]) == KEYS
+    assert all(e["low"] <= e["value"] <= e["high"] for e in out["oracle"].values())
+    # balls against balls lie closer than boxes against balls
+    assert out["oracle"]["mmd_cd"]["value"] < out["metrics"]["mmd_cd"]["value"]
+    alone = json.loads(md("eval", gen, ref, *QUICK, "--json").stdout)
+    assert alone["metrics"] == out["metrics"]  # the oracle changes nothing of GEN's row
+    result = md("eval", gen, ref, *QUICK, "--oracle", oracle)
+    lines = result.stdout.splitlines()
+    assert lines[0].startswith("3 generated vs 4 reference shapes (oracle: 3), ")
+    assert lines[1].split() == [
+        "metric",
+        "value",
+        "95%",
+        "interval",
+        "oracle",
+        "95%",
+        "interval",
+        "scale",
+    ]
+    jsd = lines[2 + KEYS_IN_ORDER.index("jsd")].split()
+    assert jsd[0] == "jsd" and float(jsd[4]) == pytest.approx(
+        out["oracle"]["jsd"]["value"], abs=1e-3
+    )
+
+
+def test_an_oracle_of_another_size_is_warned_of(md, mesh_folders):
+    gen, ref = mesh_folders  # 3 and 4 shapes
+    result = md("eval", gen, ref, *QUICK, "--oracle", ref, "--json")
+    assert result.exit_code == 0, result.output
+    assert (
+        "Warning: --oracle holds 4 shapes and GEN 3: COV and 1-NNA depend on the set size, "
+        "so the oracle's are comparable only at GEN's size"
+    ) in result.stderr
+
+
+def test_npy_clouds_have_no_valid_share_and_take_the_exact_emd(md, tmp_path):
     rng = np.random.default_rng(0)
     for name in ("gen", "ref"):
         (tmp_path / name).mkdir()
         for i in range(3):
             np.save(tmp_path / name / f"{i}.npy", rng.normal(size=(100, 3)))
     result = md(
-        "eval", tmp_path / "gen", tmp_path / "ref", "--points", "64", "--emd", "exact", "--json"
+        "eval",
+        tmp_path / "gen",
+        tmp_path / "ref",
+        *QUICK,
+        "--emd",
+        "approx",
+        "--emd-points",
+        "16",
+        "--json",
     )
     assert result.exit_code == 0, result.output
-    assert set(json.loads(result.stdout)) == KEYS
+    out = json.loads(result.stdout)
+    assert set(out["metrics"]) == KEYS and out["valid"] is None
+    assert (out["settings"]["emd"], out["settings"]["emd_points"]) == ("approx", 16)
+    table = md("eval", tmp_path / "gen", tmp_path / "ref", *QUICK).stdout.splitlines()
+    assert [line.split()[0] for line in table[2:]] == KEYS_IN_ORDER
 
 
 def _error_lines(result) -> list[str]:

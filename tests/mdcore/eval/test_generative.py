@@ -48,13 +48,44 @@ def metrics_reference(
     return mmd, len(covered) / len(ref), correct / len(union)
 
 
-def test_pairwise_chamfer_equals_brute_force():
+@pytest.mark.parametrize("method", ["kdtree", "cdist", "auto"])
+def test_pairwise_chamfer_equals_brute_force(method):
     a, b = clouds(1, 4, 30), clouds(2, 3, 40)
     expected = [[chamfer_reference(x, y) for y in b.numpy()] for x in a.numpy()]
-    block = 30 * 40 * 2  # two pairs a batch: the batching is exercised
-    assert np.allclose(pairwise_chamfer(a, b, block=block).numpy(), expected, rtol=1e-10)
+    block = 30 * 40 * 2  # cdist: two pairs a batch, so the batching is exercised
+    got = pairwise_chamfer(a, b, method=method, block=block)
+    assert np.allclose(got.numpy(), expected, rtol=1e-10)
     itself = [[chamfer_reference(x, y) for y in a.numpy()] for x in a.numpy()]
-    assert np.allclose(pairwise_chamfer(a, block=block).numpy(), itself, rtol=1e-10, atol=0)
+    within = pairwise_chamfer(a, method=method, block=block)
+    assert np.allclose(within.numpy(), itself, rtol=1e-10, atol=0)
+    assert torch.equal(within, within.T) and torch.equal(within.diagonal(), torch.zeros(4))
+
+
+def test_pairwise_chamfer_reports_its_pairs_and_refuses_an_unknown_method():
+    a, b = clouds(1, 4, 30), clouds(2, 3, 40)
+    for method in ("kdtree", "cdist"):
+        counts = []
+        pairwise_chamfer(a, b, method=method, on_pairs=counts.append)
+        assert sum(counts) == 12
+        counts = []
+        pairwise_chamfer(a, method=method, on_pairs=counts.append)
+        assert sum(counts) == 6
+    with pytest.raises(MdError, match="unknown chamfer method 'fast'; use auto or kdtree or cdist"):
+        pairwise_chamfer(a, b, method="fast")
+
+
+def test_the_emd_matches_the_first_emd_points_and_cd_reads_them_all():
+    gen, ref = clouds(21, 4, 48), clouds(22, 3, 48)
+    some = evaluate(gen, ref, emd="exact", emd_points=16)
+    prefix = evaluate(gen[:, :16], ref[:, :16], emd="exact")
+    whole = evaluate(gen, ref, emd="exact")
+    assert (some.mmd_emd, some.cov_emd, some.nna_emd) == (
+        prefix.mmd_emd,
+        prefix.cov_emd,
+        prefix.nna_emd,
+    )
+    assert (some.mmd_cd, some.jsd) == (whole.mmd_cd, whole.jsd)
+    assert some.mmd_emd != whole.mmd_emd
 
 
 def test_cd_metrics_equal_a_direct_computation():
@@ -106,9 +137,9 @@ def test_evaluate_refuses_sets_it_cannot_compare():
     x = clouds(17, 2, 16)
     with pytest.raises(MdError, match="unknown EMD method 'fast'; use approx or exact"):
         evaluate(x, x, emd="fast")
-    with pytest.raises(MdError, match=r"same \[P, 3\] points, got \[16, 3\] and \[8, 3\]"):
+    with pytest.raises(MdError, match=r"same \[P, 3\] points, got ref \[8, 3\], gen \[16, 3\]"):
         evaluate(x, x[:, :8])
-    with pytest.raises(MdError, match=r"got \[16, 2\] and \[16, 2\]"):
+    with pytest.raises(MdError, match=r"got ref \[16, 2\], gen \[16, 2\]"):
         evaluate(x[..., :2], x[..., :2])
     bad = x.clone()
     bad[1, 3, 0] = torch.nan

@@ -6,7 +6,7 @@ import torch
 import trimesh
 
 from mdcore.errors import FieldError, MdError
-from mdcore.eval.shapes import find_shapes, load_shapes, normalise
+from mdcore.eval.shapes import draw_seeds, find_shapes, load_draws, load_shapes, normalise
 from mdcore.geometry.mesh_io import save_mesh
 
 
@@ -52,7 +52,30 @@ def test_load_shapes_normalises_samples_and_subsamples(shape_folder):
     assert torch.equal(load_shapes(paths, 128, seed=3), shapes)
     assert not torch.equal(load_shapes(paths, 128, seed=4), shapes)
     whole = load_shapes(paths[1:2], 300)[0]
-    assert torch.allclose(whole, cloud)  # exactly P points: the cloud as it is
+    # exactly P points: all of the cloud's points, shuffled (a prefix is a random subset)
+    assert not torch.equal(whole, cloud)
+    assert torch.equal(whole[whole[:, 0].argsort()], cloud[cloud[:, 0].argsort()])
+
+
+def test_load_draws_reads_each_file_once_and_draws_as_load_shapes(shape_folder, monkeypatch):
+    import mdcore.eval.shapes as shapes
+
+    paths = find_shapes(shape_folder)
+    seeds = draw_seeds(3, 2)
+    assert seeds[0] == 3 and len(set(draw_seeds(3, 5) + draw_seeds(4, 5))) == 10
+    reads, meshes = [], []
+    real_read = shapes.read_shape
+    monkeypatch.setattr(shapes, "read_shape", lambda *a: reads.append(a[0]) or real_read(*a))
+    draws = load_draws(paths, 64, seeds, on_mesh=lambda path, mesh: meshes.append((path, mesh)))
+    assert draws.shape == (2, 3, 64, 3) and reads == paths
+    for k, seed in enumerate(seeds):
+        assert torch.equal(draws[k], load_shapes(paths, 64, seed=seed))
+    assert not torch.equal(draws[0], draws[1])
+    # the meshes, not the cloud, in their file's coordinates (the box spans 4 x 1 x 2 at x = 3)
+    assert [path.name for path, _ in meshes] == ["a_box.obj", "b_ball.ply"]
+    box = meshes[0][1].verts
+    assert (box.amax(0) - box.amin(0)).tolist() == pytest.approx([4.0, 1.0, 2.0])
+    assert box.mean(0)[0] == pytest.approx(3.0)
 
 
 #: .npy clouds load_shapes refuses (asked for 64 points): name -> (array, reason)
