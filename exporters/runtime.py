@@ -320,7 +320,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--sampler",
         default=defaults.sampler,
-        help="a registered sampler: ddim, ddpm, euler-maruyama (default: auto, the first choice)",
+        help=(
+            "a registered sampler: ddim, ddpm, euler-maruyama, dpm-solver-pp "
+            "(default: auto, the first choice)"
+        ),
     )
     parser.add_argument(
         "--steps",

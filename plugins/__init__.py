@@ -20,6 +20,7 @@ BUILTIN_MODULES: tuple[str, ...] = (
     "md_plugins.samplers.ddpm",
     "md_plugins.samplers.ddim",
     "md_plugins.samplers.euler_maruyama",
+    "md_plugins.samplers.dpm_solver",
     "md_plugins.denoisers.unet3d",
     "md_plugins.denoisers.gnn",
 )

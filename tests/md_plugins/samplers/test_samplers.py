@@ -1,4 +1,4 @@
-"""The three built-in samplers: the shared contract, each step against its paper's equation,
+"""The built-in samplers: the shared contract, each step against its paper's equation,
 and sampling a 1-D Gaussian with its exact epsilon."""
 
 from __future__ import annotations
@@ -9,9 +9,11 @@ import torch
 
 import md_plugins.samplers.ddim as ddim_module
 import md_plugins.samplers.ddpm as ddpm_module
+import md_plugins.samplers.dpm_solver as dpm_module
 import md_plugins.samplers.euler_maruyama as em_module
 from md_plugins.samplers.ddim import DDIMSampler
 from md_plugins.samplers.ddpm import DDPMSampler
+from md_plugins.samplers.dpm_solver import DPMSolverPlusPlusSampler
 from md_plugins.samplers.euler_maruyama import EulerMaruyamaSampler
 from mdcore.diffusion.sampler import Sampler
 from mdcore.diffusion.schedule import NoiseSchedule
@@ -32,8 +34,19 @@ SAMPLERS = {
         True,
     ),
     "euler-maruyama": (EulerMaruyamaSampler, True),
+    "dpm-solver-pp": (DPMSolverPlusPlusSampler, False),
+    "dpm-solver-pp-quadratic": (
+        lambda s, **kw: DPMSolverPlusPlusSampler(s, spacing="quadratic", **kw),
+        False,
+    ),
 }
 STOCHASTIC = [name for name, (_, draws) in SAMPLERS.items() if draws]
+# A multistep solver extrapolates from its previous step, so it refuses a step at any label
+# but the next one of its pass: the tests below that step at scattered labels, or twice at one,
+# apply to the one-step samplers only; test_dpm_solver.py checks the same promises over whole
+# passes.
+MULTISTEP = {"dpm-solver-pp", "dpm-solver-pp-quadratic"}
+ONE_STEP = [name for name in SAMPLERS if name not in MULTISTEP]
 
 
 def make(name: str, n: int | None = None, **options):
@@ -89,7 +102,7 @@ def test_a_timestep_off_the_grid_is_refused(name):
         make(name, 10).step(eps, 5, x)  # 10 steps: labels 900, 800, ..., 0
 
 
-@pytest.mark.parametrize("name", SAMPLERS)
+@pytest.mark.parametrize("name", ONE_STEP)
 def test_numpy_and_torch_give_the_same_step(name):
     sampler = make(name, 20)
     x, eps, noise = case(1)
@@ -109,7 +122,7 @@ def test_numpy_and_torch_give_the_same_step(name):
         assert single.dtype == torch.float32
 
 
-@pytest.mark.parametrize("name", SAMPLERS)
+@pytest.mark.parametrize("name", ONE_STEP)
 def test_without_noise_the_step_draws_from_the_generator(name):
     sampler = make(name, 20)
     x, eps, _ = case(2)
@@ -127,7 +140,7 @@ def test_without_noise_the_step_draws_from_the_generator(name):
     torch.testing.assert_close(tdrawn, sampler.step(teps, t, tx, noise=tnoise), rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("name", SAMPLERS)
+@pytest.mark.parametrize("name", ONE_STEP)
 def test_the_last_step_adds_no_noise(name):
     sampler = make(name, 20)
     x, eps, noise = case(3)
@@ -137,7 +150,7 @@ def test_the_last_step_adds_no_noise(name):
     )
 
 
-@pytest.mark.parametrize("name", SAMPLERS)
+@pytest.mark.parametrize("name", ONE_STEP)
 def test_every_sampler_clips_the_predicted_x0_unless_told_not_to(name):
     default, unclipped = make(name, 50), make(name, 50, clip_x0=False)
     t = int(default.timesteps[30])
@@ -178,6 +191,7 @@ def test_a_torch_generator_for_numpy_arrays_is_refused(name):
         ("ddpm", ddpm_module, DDPMSampler),
         ("ddim", ddim_module, DDIMSampler),
         ("euler-maruyama", em_module, EulerMaruyamaSampler),
+        ("dpm-solver-pp", dpm_module, DPMSolverPlusPlusSampler),
     ],
 )
 def test_the_registry_serves_each_sampler(name, module, cls):
