@@ -18,6 +18,7 @@ from mdcore.diffusion.arrays import Array, SampleStreams, as_mask, as_values, wh
 from mdcore.diffusion.loop import PredictEps, generate
 from mdcore.diffusion.sampler import Sampler
 from mdcore.geometry.cleanup import CleanupConfig, postprocess
+from mdcore.geometry.hull import close_at_hull
 from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.tetgrid import TetGrid
 
@@ -28,10 +29,13 @@ Extract = Callable[[TetGrid, Array, Array], Sequence[Mesh]]
 SDF_CHANNEL = np.array([True, False, False, False]).reshape(1, 1, 4)
 
 
-def round_sdf(x: Array) -> Array:
-    """x [B, V, 4] with the SDF channel rounded to ±1 (0 counts as outside: +1)."""
-    signs = as_values((x[..., :1] >= 0) * 2 - 1, x)
-    return where(as_mask(SDF_CHANNEL, x), signs, x)
+def round_sdf(x: Array, hull: np.ndarray | None = None) -> Array:
+    """x [B, V, 4] with the SDF channel rounded to ±1 (0 counts as outside: +1), and +1 at
+    the vertices ``hull`` [V] bool marks (:mod:`mdcore.geometry.hull`: a closed surface)."""
+    outside = x[..., :1] >= 0
+    if hull is not None:
+        outside = outside | as_mask(hull[:, None], x)
+    return where(as_mask(SDF_CHANNEL, x), as_values(outside * 2 - 1, x), x)
 
 
 def seeded_noise(
@@ -60,6 +64,7 @@ def sample_grids(
     x_T: Array,
     *,
     refine_noise: Array | None = None,
+    hull: np.ndarray | None = None,
     known: Array | None = None,
     known_mask: Array | None = None,
     free_last: int = 0,
@@ -70,8 +75,10 @@ def sample_grids(
 
     With ``refine_noise`` (x_T of a second pass, [B, V, 4]), the same loop runs again from it
     and regenerates the offsets while the rounded SDFs are held fixed by replacement, so the
-    offsets agree with the final signs (the paper's refinement). ``generator`` feeds the
-    stochastic steps and the replacement's forward noising.
+    offsets agree with the final signs (the paper's refinement). ``hull`` [V] bool (the grid's
+    :meth:`~mdcore.geometry.tetgrid.TetGrid.hull_vertices`) are rounded to +1 whatever the
+    loop left there, so the surface is closed before refinement fits offsets to it.
+    ``generator`` feeds the stochastic steps and the replacement's forward noising.
 
     ``known``, ``known_mask`` and ``free_last`` condition the first pass as
     :func:`~mdcore.diffusion.loop.generate` takes them (shape completion); refinement then
@@ -87,7 +94,8 @@ def sample_grids(
             free_last=free_last,
             generator=generator,
             progress=progress,
-        )
+        ),
+        hull,
     )
     if refine_noise is None:
         return x
@@ -113,10 +121,11 @@ def grids_to_meshes(
     deform_scale: float,
     cleanup: CleanupConfig | None = None,
 ) -> list[Mesh]:
-    """One mesh per grid state of x [B, V, 4]; ``cleanup`` (if given) removes small parts
-    and smooths. An entry with no surface gives an empty mesh (callers report it)."""
+    """One mesh per grid state of x [B, V, 4], closed at the grid's hull; ``cleanup`` (if
+    given) removes small parts and smooths. An entry with no surface gives an empty mesh
+    (callers report it)."""
     positions = grid.positions(x[..., 1:], deform_scale)
-    meshes = extract(grid, x[..., 0], positions)
+    meshes = extract(grid, close_at_hull(grid, x[..., 0]), positions)
     if cleanup is None:
         return list(meshes)
     return [postprocess(mesh, cleanup) for mesh in meshes]

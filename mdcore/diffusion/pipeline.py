@@ -313,6 +313,7 @@ class Pipeline:
             self.sampler,
             asarray(x_T),
             refine_noise=asarray(x_R) if self.config.refine else None,
+            hull=self.grid.hull_vertices(),
             generator=streams,
             progress=on_step,
             **held,

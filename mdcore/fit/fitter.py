@@ -23,6 +23,7 @@ from mdcore.fit.carving import sign_loss, view_signs
 from mdcore.fit.config import FitConfig
 from mdcore.fit.initial_sdf import initial_sdf
 from mdcore.fit.targets import Target, Views
+from mdcore.geometry.hull import close_at_hull, hull_mask
 from mdcore.geometry.mesh import Mesh
 from mdcore.geometry.packed import host_ints
 from mdcore.geometry.surface_points import (
@@ -96,6 +97,7 @@ class Fitter:
         self.config = config
         self.device = torch.device(device)
         self.verts = grid.tensors(self.device).verts
+        self.hull = hull_mask(grid, self.device)
 
     # rendering -------------------------------------------------------------------------
 
@@ -171,9 +173,10 @@ class Fitter:
     # optimisation ----------------------------------------------------------------------
 
     def extract(self, sdf: torch.Tensor, deform: torch.Tensor) -> list[Mesh]:
-        """The meshes of grid states ``sdf`` [B, V] and ``deform`` [B, V, 3]."""
+        """The meshes of grid states ``sdf`` [B, V] and ``deform`` [B, V, 3], closed at the
+        grid's hull (so the losses see the capped surface a record will give)."""
         positions = self.grid.positions(deform, self.config.deform_scale)
-        return self.extractor.extract(self.grid, sdf, positions)
+        return self.extractor.extract(self.grid, close_at_hull(self.grid, sdf), positions)
 
     def _run_pass(
         self,
@@ -223,8 +226,11 @@ class Fitter:
             if optimise_sdf:
                 w0, w1 = c.sdf_reg
                 weight = w0 + (w1 - w0) * min(1.0, step / max(1, c.sdf_reg_steps - 1))
-                terms["sdf_reg"] = sdf_edge_regulariser(self.grid, sdf)
-                terms["sign"] = sign_loss(sdf, view_sign)
+                # on the field the extraction sees: a regulariser on the raw values at the
+                # hull drifted them (four times the steps gave 12x the chamfer at R=16)
+                closed = close_at_hull(self.grid, sdf)
+                terms["sdf_reg"] = sdf_edge_regulariser(self.grid, closed)
+                terms["sign"] = sign_loss(closed, view_sign)
                 loss = loss + weight * terms["sdf_reg"] + c.w_sign * terms["sign"]
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
@@ -249,13 +255,14 @@ class Fitter:
         deform.requires_grad_(c.offsets_in_pass1)
         bank = self._view_bank(targets, generator)
         with torch.no_grad():
-            view_sign = view_signs(self.verts, bank, self.grid.spacing)
+            # the hull is held outside whatever the views say, so its signs are undecided
+            view_sign = torch.where(self.hull, 0.0, view_signs(self.verts, bank, self.grid.spacing))
         losses = self._run_pass(
             sdf, deform, targets, c.iters_sdf, generator, bank, view_sign, on_step
         )
         deform.requires_grad_(True)
         with torch.no_grad():
-            signs = torch.where(sdf > 0, 1.0, -1.0)
+            signs = close_at_hull(self.grid, torch.where(sdf > 0, 1.0, -1.0))
         losses = self._run_pass(
             signs, deform, targets, c.iters_offsets, generator, bank, None, on_step
         )

@@ -81,6 +81,25 @@ class TetGrid:
         """``name-R``, as records and checkpoints name the grid they belong to."""
         return f"{self.name}-{self.resolution}"
 
+    def hull_vertices(self) -> np.ndarray:
+        """[V] bool: the vertices of the faces that only one tet has, the boundary of the
+        tets' union (for the BCC grid: some sites at 0.5 and some one lattice step inside)."""
+
+        def build() -> np.ndarray:
+            faces = np.sort(self.tets[:, [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]], axis=2)
+            v = np.int64(self.num_verts)
+            keys = ((faces[..., 0] * v + faces[..., 1]) * v + faces[..., 2]).ravel()
+            keys.sort()
+            repeated = np.zeros(keys.size, dtype=bool)
+            repeated[1:] = keys[1:] == keys[:-1]
+            repeated[:-1] |= repeated[1:]
+            once = keys[~repeated]
+            hull = np.zeros(self.num_verts, dtype=bool)
+            hull[np.concatenate([once // (v * v), once // v % v, once % v])] = True
+            return hull
+
+        return self.memo("hull_vertices", build)
+
     def flat_index(self) -> np.ndarray:
         """[V] int64 index of each vertex's site in the flattened R^3 lattice."""
         r = self.resolution

@@ -284,12 +284,14 @@ def record_to_mesh(
     cleanup: CleanupConfig | None = None,
     device: torch.device | str = "cpu",
 ) -> Mesh:
-    """Extract the record's surface with ``extractor`` on ``device``; ``cleanup`` (if given)
-    removes small parts and smooths."""
+    """Extract the record's surface with ``extractor`` on ``device``, closed at the grid's
+    hull (:mod:`mdcore.geometry.hull`; records made before md closed them are too);
+    ``cleanup`` (if given) removes small parts and smooths."""
     from mdcore.geometry.cleanup import postprocess
+    from mdcore.geometry.hull import close_at_hull
 
     grid = grid_of(record)
-    sdf = record.sdf.to(device)[None]
+    sdf = close_at_hull(grid, record.sdf.to(device)[None])
     positions = grid.positions(record.deform.to(device)[None], record.deform_scale)
     with torch.no_grad():
         (mesh,) = extractor.extract(grid, sdf, positions)

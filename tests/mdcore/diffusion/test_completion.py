@@ -13,6 +13,7 @@ from mdcore.diffusion.pipeline import Condition
 from mdcore.fit.depth_view import render_view
 from mdcore.fit.fitter import FitResult
 from mdcore.fit.view_camera import ViewCamera
+from mdcore.geometry.hull import close_at_hull
 from mdcore.geometry.mesh import Mesh
 from mdcore.train.checkpoint import load_checkpoint
 from tests.runs import run_pipeline
@@ -73,10 +74,12 @@ def complete(run, condition: Condition, n: int = 3, **options):
 
 
 def tiny_condition(run, free_last: int = 0) -> Condition:
-    """Half the vertices known, with a ±1 SDF and offsets as a fit gives them."""
+    """Half the vertices known, with a ±1 SDF (outside at the grid's hull) and offsets as a
+    fit gives them."""
     grid = load_checkpoint(run, "cpu").grid
     generator = torch.Generator().manual_seed(0)
-    sdf = torch.where(torch.rand(grid.num_verts, generator=generator) < 0.4, -1.0, 1.0)
+    inside = torch.rand(grid.num_verts, generator=generator) < 0.4
+    sdf = close_at_hull(grid, torch.where(inside, -1.0, 1.0))
     deform = torch.rand(grid.num_verts, 3, generator=generator) - 0.5
     mask = torch.rand(grid.num_verts, 1, generator=generator) < 0.5
     return Condition(torch.cat([sdf[:, None], deform], 1).numpy(), mask.numpy(), free_last)

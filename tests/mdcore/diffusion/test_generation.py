@@ -86,7 +86,7 @@ def test_an_exact_model_generates_its_one_shape_in_numpy_and_torch():
 @pytest.mark.parametrize("cleanup", [None, CleanupConfig()])
 def test_grids_to_meshes_is_the_same_with_either_extractor(cleanup):
     predict, x0 = ball_predictor(GRID)
-    x = np.stack([x0, -np.abs(x0)])  # a ball, and a grid with no surface
+    x = np.stack([x0, np.abs(x0)])  # a ball, and a grid with no surface (all outside)
     x[0, :, 1:] = np.random.default_rng(1).uniform(-0.3, 0.3, (GRID.num_verts, 3))
     numpy_meshes = grids_to_meshes(GRID, x, extract_numpy, deform_scale=1.0, cleanup=cleanup)
     torch_meshes = grids_to_meshes(

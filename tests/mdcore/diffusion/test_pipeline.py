@@ -17,6 +17,7 @@ from mdcore.diffusion.pipeline import Condition, Pipeline
 from mdcore.diffusion.sampler import build_sampler
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.errors import FieldError, MdError
+from mdcore.geometry.hull import close_at_hull
 from mdcore.geometry.marching_tets_numpy import NumpyMarchingTets
 
 GRID = build(8)
@@ -101,7 +102,8 @@ def test_a_condition_holds_its_entries_exactly_and_the_seeds_change_the_rest():
     rng = np.random.default_rng(0)
     known = np.concatenate(
         [
-            np.where(rng.random((GRID.num_verts, 1)) < 0.4, -1.0, 1.0),
+            # outside at the hull, as a fit leaves it
+            close_at_hull(GRID, np.where(rng.random(GRID.num_verts) < 0.4, -1.0, 1.0))[:, None],
             rng.uniform(-0.5, 0.5, (GRID.num_verts, 3)),
         ],
         axis=1,

@@ -449,3 +449,19 @@ def test_a_fit_step_costs_about_as_many_ops_for_eight_shapes_as_for_two():
     # what still grows on the CPU: a KD-tree per shape in the nearest-neighbour search (4 ops
     # a shape) and the silhouette walk's early exit, which more shapes delay (6-7)
     assert (eight - two) / 6 <= 16
+
+
+@pytest.mark.parametrize("family", ["chair", "table"])
+def test_a_fit_of_a_closed_shape_reaching_the_grid_hull_is_watertight(family):
+    """A procedural shape normalised into [-0.45, 0.45]^3 reaches within 0.0065 of the R=24
+    grid's hull: the fit's record extracts closed (before the closure at the hull, 3 of 4
+    R=24 chairs came out with 8 to 44 open edges)."""
+    mesh = Mesh.from_trimesh(make_instance(family, get("shape", family), 0, 0)[0])
+    f = fitter(24, fit_config("fast", iters_sdf=8, iters_offsets=8, image_size=48))
+    result = f.fit([make_target(mesh, f.config, torch.device("cpu"))])[0]
+    (surface,) = f.extract(result.sdf[None], result.deform[None])
+    shape = trimesh.Trimesh(surface.verts.detach().numpy(), surface.faces.numpy(), process=False)
+    edges, counts = np.unique(np.sort(shape.edges, axis=1), axis=0, return_counts=True)
+    assert (counts == 2).all() and shape.is_winding_consistent
+    assert np.abs(shape.vertices).max() > 0.44  # it does reach the hull's neighbourhood
+    assert (result.sdf[torch.from_numpy(f.grid.hull_vertices())] == 1).all()

@@ -12,6 +12,7 @@ import torch
 from safetensors.torch import save
 
 from mdcore import get
+from mdcore.geometry.hull import close_at_hull
 from mdcore.records.record import GridRecord, RecordError, load_record, record_to_mesh, save_record
 
 hypothesis = pytest.importorskip("hypothesis")
@@ -144,10 +145,11 @@ def test_random_records_round_trip(record):
     assert (back.grid, back.resolution) == (record.grid, record.resolution)
     assert back.deform_scale == record.deform_scale  # exactly: written as repr
     assert back.metadata == record.metadata
-    # and the loaded record extracts the surface of the state it was given
+    # and the loaded record extracts the surface of the state it was given, closed at the hull
     grid = get("grid", "bcc")(resolution=record.resolution)
     positions = grid.positions(record.deform.half().float()[None], record.deform_scale)
-    (expected,) = get("extractor", "marching-tets")().extract(grid, back.sdf[None], positions)
+    sdf = close_at_hull(grid, back.sdf[None])
+    (expected,) = get("extractor", "marching-tets")().extract(grid, sdf, positions)
     mesh = record_to_mesh(back, get("extractor", "marching-tets")())
     assert torch.equal(mesh.faces, expected.faces)
     torch.testing.assert_close(mesh.verts, expected.verts)
