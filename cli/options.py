@@ -8,7 +8,7 @@ import click
 
 from mdcore.diffusion.config import MAX_SEED, SampleConfig
 from mdcore.errors import MdError
-from mdcore.geometry.cleanup import CleanupConfig
+from mdcore.geometry.cleanup import CLEANUPS
 
 
 class ManyValues(click.Option):
@@ -118,7 +118,7 @@ SAMPLING = SampleConfig()
 
 
 def sampling_options(refine_what: str = "the offsets"):
-    """``--sampler --steps --eta --batch --refine/--no-refine --cleanup/--raw``, with
+    """``--sampler --steps --eta --batch --refine/--no-refine --cleanup/--raw --smooth``, with
     :class:`SampleConfig`'s defaults; the verb receives them under those names, for
     :func:`sample_config`."""
     options = [
@@ -148,8 +148,9 @@ def sampling_options(refine_what: str = "the offsets"):
             "--cleanup/--raw",
             default=SAMPLING.cleanup is not None,
             show_default=True,
-            help="Remove small parts and Laplacian-smooth (lambda 0.25, 5 steps).",
+            help="Remove small parts (and smooth, as --smooth says); --raw: the mesh as extracted.",
         ),
+        smooth_option(SAMPLING.cleanup.smoother if SAMPLING.cleanup else "none"),
     ]
 
     def decorate(command):
@@ -160,8 +161,28 @@ def sampling_options(refine_what: str = "the offsets"):
     return decorate
 
 
+def smooth_option(default: str):
+    """``--smooth NAME``: the smoother of the clean-up (:data:`CLEANUPS`)."""
+    return click.option(
+        "--smooth",
+        type=click.Choice(list(CLEANUPS)),
+        default=default,
+        show_default=True,
+        help="Smoothing after the small parts are removed: none, taubin (lambda 0.5, mu "
+        "0.53, 5 iterations; does not shrink) or laplacian (the paper's lambda 0.25, 5 "
+        "steps; shrinks). Measured in docs/generation.md.",
+    )
+
+
 def sample_config(
-    *, sampler: str, steps: int, eta: float | None, batch: int, refine: bool, cleanup: bool
+    *,
+    sampler: str,
+    steps: int,
+    eta: float | None,
+    batch: int,
+    refine: bool,
+    cleanup: bool,
+    smooth: str,
 ) -> SampleConfig:
     """The SampleConfig of :func:`sampling_options`' values."""
     return SampleConfig(
@@ -169,7 +190,7 @@ def sample_config(
         steps=steps,
         options={} if eta is None else {"eta": eta},
         refine=refine,
-        cleanup=CleanupConfig() if cleanup else None,
+        cleanup=CLEANUPS[smooth] if cleanup else None,
         batch=batch,
     )
 

@@ -8,7 +8,7 @@ from typing import Any, ClassVar, Self
 
 from mdcore.config import StrictConfig
 from mdcore.errors import FieldError, MdError
-from mdcore.geometry.cleanup import CleanupConfig
+from mdcore.geometry.cleanup import SAMPLE_CLEANUP, CleanupConfig
 
 #: the largest seed a sample takes: sample i of a run draws from seed + i, which a
 #: numpy.random.default_rng takes, as torch generators take an int64
@@ -36,7 +36,7 @@ class SampleConfig(StrictConfig):
     steps: int = 100
     options: dict[str, Any] = dataclasses.field(default_factory=dict)
     refine: bool = True
-    cleanup: CleanupConfig | None = CleanupConfig()
+    cleanup: CleanupConfig | None = SAMPLE_CLEANUP
     batch: int = 8
 
     def __post_init__(self) -> None:

@@ -1,8 +1,10 @@
-"""Post-processing of extracted meshes: drop floating bits, then Laplacian smoothing.
+"""Post-processing of extracted meshes: drop floating bits, then (optionally) smooth.
 
-This is the clean-up MeshDiffusion applies to every sampled mesh: connected components that
-are small next to the largest one are removed, then a few explicit Laplacian steps
-(lambda 0.25, 5 iterations, no volume correction) take off the staircase of the tet grid.
+MeshDiffusion's clean-up removes connected components that are small next to the largest
+one, then takes a few explicit Laplacian steps (lambda 0.25, 5 iterations), which shrink
+every surface. md keeps the component filter and offers Taubin's lambda/mu smoothing, which
+does not shrink; docs/generation.md ("Clean-up") has the measurements behind each verb's
+default (:data:`RECORD_CLEANUP`, :data:`SAMPLE_CLEANUP`).
 """
 
 from __future__ import annotations
@@ -13,7 +15,11 @@ from typing import ClassVar
 import numpy as np
 
 from mdcore.config import StrictConfig
+from mdcore.errors import FieldError
 from mdcore.geometry.mesh import Mesh
+
+#: what ``CleanupConfig.smoother`` may name
+SMOOTHERS = ("none", "taubin", "laplacian")
 
 
 @dataclass(frozen=True)
@@ -24,19 +30,43 @@ class CleanupConfig(StrictConfig):
         fraction of the largest component's (0.05: floaters and specks go, a second real
         part of a shape stays; 0 keeps every component).
     :ivar min_component_faces: also drop a component with fewer faces than this (0: off).
-    :ivar smooth_iterations: explicit Laplacian steps (0 disables smoothing).
-    :ivar smooth_lambda: step size of each Laplacian step, in (0, 1].
+    :ivar smoother: ``none``, ``taubin`` (:func:`taubin_smooth`) or ``laplacian``
+        (:func:`laplacian_smooth`, the paper's, which shrinks).
+    :ivar smooth_iterations: smoothing iterations (0 disables smoothing).
+    :ivar smooth_lambda: the step of each (first) umbrella step, in (0, 1].
+    :ivar smooth_mu: Taubin's backward step, a little above ``smooth_lambda``.
     """
 
     min_component_fraction: float = 0.05
     min_component_faces: int = 0
+    smoother: str = "none"
     smooth_iterations: int = 5
-    smooth_lambda: float = 0.25
+    smooth_lambda: float = 0.5
+    smooth_mu: float = 0.53
 
     KIND: ClassVar[str] = "clean-up config"
 
+    def __post_init__(self) -> None:
+        if self.smoother not in SMOOTHERS:
+            raise FieldError("smoother", self.smoother, f"use one of {', '.join(SMOOTHERS)}")
 
-DEFAULT_CLEANUP = CleanupConfig()
+
+#: the clean-up each smoother name stands for (``md sample --smooth``, ``md extract --smooth``):
+#: components alone; Taubin lambda 0.5 / mu 0.53, 5 iterations; the paper's Laplacian lambda
+#: 0.25 x 5
+CLEANUPS: dict[str, CleanupConfig] = {
+    "none": CleanupConfig(),
+    "taubin": CleanupConfig(smoother="taubin"),
+    "laplacian": CleanupConfig(smoother="laplacian", smooth_lambda=0.25),
+}
+
+#: ``md extract``'s: none, the surface as extracted; on fitted records every smoother raised
+#: the chamfer to the source and the component filter once dropped a table's leg
+#: (docs/generation.md, "Clean-up")
+RECORD_CLEANUP: CleanupConfig | None = None
+
+#: ``md sample``'s (and complete's, interpolate's): the paper's until the samples are measured
+SAMPLE_CLEANUP = CLEANUPS["laplacian"]
 
 
 def _like(mesh: Mesh, verts: np.ndarray, faces: np.ndarray, keep: np.ndarray | None) -> Mesh:
@@ -88,32 +118,65 @@ def remove_small_components(mesh: Mesh, *, min_fraction: float = 0.05, min_faces
 def laplacian_smooth(mesh: Mesh, lam: float = 0.25, iterations: int = 5) -> Mesh:
     """Explicit umbrella-Laplacian smoothing, ``v += lam * (mean(neighbours) - v)`` per step.
 
-    No volume correction: the surface shrinks a little, as in the paper's post-processing.
-    Vertices no face uses stay where they are.
+    No volume correction: the surface shrinks, as in the paper's post-processing (a fitted
+    chair's extremes move in by about a fifth of a lattice step at R=24). Vertices no face
+    uses stay where they are.
 
     :param mesh: verts [N, 3], faces [F, 3]; returned with the same topology.
     """
-    if mesh.is_empty or iterations <= 0 or lam == 0:
+    if iterations <= 0 or lam == 0:
+        return mesh
+
+    def smooth(tm) -> None:
+        import trimesh
+
+        trimesh.smoothing.filter_laplacian(
+            tm,
+            lamb=lam,
+            iterations=iterations,
+            implicit_time_integration=False,
+            volume_constraint=False,
+        )
+
+    return _smoothed(mesh, smooth)
+
+
+def taubin_smooth(mesh: Mesh, lam: float = 0.5, mu: float = 0.53, iterations: int = 5) -> Mesh:
+    """Taubin's lambda/mu smoothing (1995): each iteration an umbrella step of ``lam``, then
+    one of ``-mu`` (mu a little above lam), which takes off the tet grid's staircase without
+    shrinking the surface as the Laplacian does. Vertices no face uses stay where they are.
+
+    :param mesh: verts [N, 3], faces [F, 3]; returned with the same topology.
+    """
+    if iterations <= 0 or lam == 0:
+        return mesh
+
+    def smooth(tm) -> None:
+        import trimesh
+
+        # trimesh counts the lam and -mu steps apart
+        trimesh.smoothing.filter_taubin(tm, lamb=lam, nu=mu, iterations=2 * iterations)
+
+    return _smoothed(mesh, smooth)
+
+
+def _smoothed(mesh: Mesh, smooth) -> Mesh:
+    """``mesh`` with ``smooth`` (in place on a trimesh of the vertices faces use) applied."""
+    if mesh.is_empty:
         return mesh
     verts, faces = mesh.arrays()
     used, inverse = np.unique(faces, return_inverse=True)
     import trimesh
 
     tm = trimesh.Trimesh(vertices=verts[used], faces=inverse.reshape(faces.shape), process=False)
-    trimesh.smoothing.filter_laplacian(
-        tm,
-        lamb=lam,
-        iterations=iterations,
-        implicit_time_integration=False,
-        volume_constraint=False,
-    )
+    smooth(tm)
     out = verts.copy()
     out[used] = tm.vertices
     return _like(mesh, out, faces, None)
 
 
-def postprocess(mesh: Mesh, config: CleanupConfig = DEFAULT_CLEANUP) -> Mesh:
-    """Remove small components, then Laplacian-smooth, as ``config`` says.
+def postprocess(mesh: Mesh, config: CleanupConfig = CLEANUPS["none"]) -> Mesh:
+    """Remove small components, then smooth, as ``config`` says.
 
     An empty mesh comes back unchanged.
     """
@@ -124,4 +187,10 @@ def postprocess(mesh: Mesh, config: CleanupConfig = DEFAULT_CLEANUP) -> Mesh:
         min_fraction=config.min_component_fraction,
         min_faces=config.min_component_faces,
     )
-    return laplacian_smooth(mesh, lam=config.smooth_lambda, iterations=config.smooth_iterations)
+    if config.smoother == "taubin":
+        return taubin_smooth(
+            mesh, config.smooth_lambda, config.smooth_mu, iterations=config.smooth_iterations
+        )
+    if config.smoother == "laplacian":
+        return laplacian_smooth(mesh, config.smooth_lambda, config.smooth_iterations)
+    return mesh

@@ -95,10 +95,11 @@ def test_fit_then_extract_gives_the_sphere_it_was_given(cli, tmp_path):
     theirs *= radius / np.linalg.norm(theirs, axis=1, keepdims=True)
     to_sphere = (np.linalg.norm(ours, axis=1) - radius) ** 2
     cd = to_sphere.mean() + (cKDTree(ours).query(theirs)[0] ** 2).mean()
-    # measured: chamfer 0.022 steps^2 and every vertex within 0.23 steps of the sphere when
-    # fitted, 0.19 and 1.0 with the offsets left at zero
+    # measured: chamfer 0.022 steps^2 and every vertex of the raw surface (md extract's
+    # default) within 0.61 steps of the sphere when fitted (0.23 after the paper's Laplacian
+    # smoothing), 0.19 and over 1.0 with the offsets left at zero
     assert cd < 0.06 * step**2, cd / step**2
-    assert np.abs(np.linalg.norm(mesh.vertices, axis=1) - radius).max() < 0.5 * step
+    assert np.abs(np.linalg.norm(mesh.vertices, axis=1) - radius).max() < 0.8 * step
     assert mesh.is_watertight and mesh.volume == pytest.approx(4 / 3 * np.pi * radius**3, rel=0.03)
 
 
@@ -366,3 +367,43 @@ def test_extract_refuses_a_record_of_nan_offsets_and_writes_no_mesh(cli, tmp_pat
         "(0, 100.0]\n"
     )
     assert not (tmp_path / "m.obj").exists()
+
+
+@pytest.mark.parametrize("family", ["chair", "table", "lamp", "mug"])
+def test_md_extracts_default_keeps_a_fitted_records_chamfer(cli, family, tmp_path):
+    """md extract's default may not raise the chamfer to the source by more than 5% over
+    --raw (issue #50); the paper's clean-up does (docs/generation.md: +35-130% on fitted
+    records), so the bound can fail."""
+    from mdcore import get
+    from mdcore.fit.config import fit_config
+    from mdcore.fit.fitter import Fitter
+    from mdcore.fit.targets import make_target
+    from mdcore.geometry.mesh import Mesh
+    from mdcore.geometry.procedural import make_instance
+    from mdcore.geometry.surface_points import chamfer, sample_surface
+    from mdcore.records.record import GridRecord, save_record
+
+    source = Mesh.from_trimesh(make_instance(family, get("shape", family), 0, 1)[0])
+    config = fit_config("fast", iters_sdf=16, iters_offsets=16, image_size=48)
+    fitter = Fitter(
+        get("grid", "bcc")(resolution=24),
+        get("extractor", "marching-tets")(),
+        get("renderer", "torch")(device="cpu"),
+        config,
+        torch.device("cpu"),
+    )
+    result = fitter.fit([make_target(source, config, torch.device("cpu"))])[0]
+    record = tmp_path / "shape.safetensors"
+    save_record(record, GridRecord(result.sdf, result.deform, "bcc", 24, config.deform_scale))
+    truth = sample_surface(source.verts, source.faces, 20000, torch.Generator().manual_seed(0))
+
+    def chamfer_of(*options: str) -> float:
+        path = tmp_path / f"mesh{len(list(tmp_path.glob('*.ply')))}.ply"
+        assert invoke(cli, "extract", str(record), "-o", str(path), *options).exit_code == 0
+        mesh = Mesh.from_trimesh(load_trimesh(path))
+        points = sample_surface(mesh.verts, mesh.faces, 20000, torch.Generator().manual_seed(1))
+        return float(chamfer(points, truth))
+
+    raw = chamfer_of("--raw")
+    assert chamfer_of() <= 1.05 * raw
+    assert chamfer_of("--postprocess", "--smooth", "laplacian") > 1.05 * raw

@@ -1,4 +1,5 @@
-"""mesh_cleanup: floating components go, Laplacian smoothing is the plain (shrinking) kind."""
+"""cleanup: floating components go, Laplacian smoothing is the plain (shrinking) kind, Taubin's
+lambda/mu does not shrink, and the presets are what the docs say."""
 
 from __future__ import annotations
 
@@ -7,11 +8,15 @@ import pytest
 import torch
 import trimesh
 
+from mdcore.errors import FieldError
 from mdcore.geometry.cleanup import (
+    CLEANUPS,
+    RECORD_CLEANUP,
     CleanupConfig,
     laplacian_smooth,
     postprocess,
     remove_small_components,
+    taubin_smooth,
 )
 from mdcore.geometry.mesh import Mesh
 
@@ -94,22 +99,68 @@ def test_unused_vertices_stay_put() -> None:
 
 def test_postprocess_does_both_and_zero_iterations_leaves_vertices_alone() -> None:
     mesh, big_faces = _sphere_and_speck()
-    cleaned = postprocess(mesh)
+    cleaned = postprocess(mesh, CLEANUPS["laplacian"])
     assert cleaned.num_faces == big_faces
     assert cleaned.verts.norm(dim=1).max() < 1.0 - 1e-4  # smoothed: the sphere shrank
 
-    unsmoothed = postprocess(mesh, CleanupConfig(smooth_iterations=0))
-    assert unsmoothed.num_faces == big_faces
-    assert torch.equal(unsmoothed.verts, mesh.verts[: unsmoothed.num_verts])
+    for unsmoothed in (
+        postprocess(mesh),
+        postprocess(mesh, CleanupConfig(smoother="taubin", smooth_iterations=0)),
+    ):
+        assert unsmoothed.num_faces == big_faces
+        assert torch.equal(unsmoothed.verts, mesh.verts[: unsmoothed.num_verts])
 
-    untouched = postprocess(mesh, CleanupConfig(min_component_fraction=0.0, smooth_iterations=0))
+    untouched = postprocess(mesh, CleanupConfig(min_component_fraction=0.0))
     assert torch.equal(untouched.verts, mesh.verts) and torch.equal(untouched.faces, mesh.faces)
 
 
-def test_defaults_are_the_papers() -> None:
-    config = CleanupConfig()
-    assert (config.smooth_lambda, config.smooth_iterations) == (0.25, 5)
-    assert config.min_component_fraction == pytest.approx(0.05)
+def test_the_presets_are_the_documented_ones() -> None:
+    paper = CLEANUPS["laplacian"]
+    assert (paper.smoother, paper.smooth_lambda, paper.smooth_iterations) == ("laplacian", 0.25, 5)
+    taubin = CLEANUPS["taubin"]
+    assert (taubin.smoother, taubin.smooth_lambda, taubin.smooth_mu) == ("taubin", 0.5, 0.53)
+    assert taubin.smooth_iterations == 5
+    assert CLEANUPS["none"].smoother == "none" and RECORD_CLEANUP is None
+    assert all(c.min_component_fraction == pytest.approx(0.05) for c in CLEANUPS.values())
+    with pytest.raises(FieldError, match="smoother"):
+        CleanupConfig(smoother="hc")
+
+
+def _umbrella(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """[N, 3] mean of each vertex's edge neighbours minus the vertex, written out."""
+    neighbours: list[set[int]] = [set() for _ in verts]
+    for f in faces:
+        for i in range(3):
+            a, b = int(f[i]), int(f[(i + 1) % 3])
+            neighbours[a].add(b)
+            neighbours[b].add(a)
+    return np.array([verts[sorted(n)].mean(0) for n in neighbours]) - verts
+
+
+def test_a_taubin_iteration_is_a_lambda_step_then_a_minus_mu_step() -> None:
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    rng = np.random.default_rng(0)
+    verts = sphere.vertices * (1 + 0.05 * rng.standard_normal((len(sphere.vertices), 1)))
+    expected = verts.copy()
+    for _ in range(2):
+        expected = expected + 0.5 * _umbrella(expected, sphere.faces)
+        expected = expected - 0.53 * _umbrella(expected, sphere.faces)
+    mesh = Mesh(torch.from_numpy(verts), torch.from_numpy(sphere.faces))
+    out = taubin_smooth(mesh, lam=0.5, mu=0.53, iterations=2)
+    np.testing.assert_allclose(out.verts.numpy(), expected, rtol=0, atol=1e-12)
+    assert torch.equal(out.faces, mesh.faces)
+
+
+def test_taubin_takes_off_noise_without_shrinking_where_the_laplacian_shrinks() -> None:
+    sphere = trimesh.creation.icosphere(subdivisions=3)  # radius 1
+    rng = np.random.default_rng(1)
+    radial = 1 + 0.02 * rng.standard_normal((len(sphere.vertices), 1))
+    mesh = Mesh(torch.from_numpy(sphere.vertices * radial), torch.from_numpy(sphere.faces))
+    taubin = postprocess(mesh, CLEANUPS["taubin"]).verts.norm(dim=1)
+    paper = postprocess(mesh, CLEANUPS["laplacian"]).verts.norm(dim=1)
+    assert abs(float(taubin.mean()) - 1.0) < 0.005  # measured 1.001
+    assert float(paper.mean()) < 0.99  # measured 0.985: the plain Laplacian shrinks
+    assert float(taubin.std()) < 0.6 * float(radial.std())  # measured 0.45: noise halved
 
 
 def test_an_empty_mesh_comes_back() -> None:
