@@ -24,8 +24,7 @@ covers every copy of a covered reference) is in :mod:`mdcore.eval.generative`.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +32,7 @@ import torch
 
 from mdcore.errors import FieldError, MdError
 from mdcore.eval.generative import LIMITS, SetDistances, metrics_of
+from mdcore.torch_threads import one_torch_thread
 
 #: the share of the replicates an interval holds: from the 2.5th to the 97.5th percentile
 LEVEL = 0.95
@@ -110,7 +110,7 @@ def metric_intervals(
     values = np.mean([list(m.values()) for m in whole], axis=0)
     n_ref, n_gen = draws[0].sizes
     samples = []
-    with _one_thread():
+    with one_torch_thread():
         for r in replicates(len(draws), n_ref, n_gen, count, seed):
             metrics = metrics_of(draws[r.draw], r.ref_index, r.gen_index)
             samples.append(list(metrics.as_dict().values()))
@@ -150,16 +150,3 @@ def percentile_bounds(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     tail = 100 * (1 - LEVEL) / 2
     low, high = np.percentile(samples, [tail, 100 - tail], axis=0)
     return low, high
-
-
-@contextmanager
-def _one_thread() -> Iterator[None]:
-    """torch on one thread inside the block: a replicate is many operations on matrices of a
-    few hundred rows, where a thread pool's hand-offs cost more than the work (15 times more
-    on a busy 2-core machine)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)

@@ -9,7 +9,7 @@ from click.testing import CliRunner
 
 from md_cli.bench.train import known_peak
 from md_cli.main import build_cli
-from tests.mdcore.train.helpers import one_torch_thread
+from mdcore.torch_threads import one_torch_thread
 
 
 def test_table_has_one_row_per_setting_with_flops_and_no_cpu_peak():

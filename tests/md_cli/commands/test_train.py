@@ -16,10 +16,11 @@ from safetensors import SafetensorError
 
 from md_cli.main import build_cli
 from mdcore.folder_lock import hold
+from mdcore.torch_threads import one_torch_thread
 from mdcore.train.checkpoint import load_checkpoint
 from mdcore.train.logs import read_metrics
 from mdcore.train.run_folder import checkpoint_folder, read_config
-from tests.mdcore.train.helpers import flatten, one_torch_thread, write_dataset
+from tests.mdcore.train.helpers import flatten, write_dataset
 
 TINY = ["--denoiser", "unet3d", "--preset", "tiny", "--batch", "2", "--device", "cpu"]
 

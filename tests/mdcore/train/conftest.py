@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from mdcore.torch_threads import one_torch_thread
 from mdcore.train.data import GridDataset
-from tests.mdcore.train.helpers import one_torch_thread, write_dataset
+from tests.mdcore.train.helpers import write_dataset
 
 
 @pytest.fixture(autouse=True, scope="package")

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -39,18 +37,6 @@ def write_dataset(
             {"source": f"meshes/bad{i}.obj", "record": f"bad{i}.safetensors", "status": "failed"}
         )
     return folder
-
-
-@contextmanager
-def one_torch_thread() -> Iterator[None]:
-    """Training tests run thousands of tiny ops; on a machine busy with other work, OpenMP
-    threads waiting on each other make them up to sixty times slower than one thread."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def tiny_unet(resolution: int = 8):
