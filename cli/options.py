@@ -84,7 +84,8 @@ def component_option(kind: str, flag: str | None = None, **kwargs):
     """``--<kind>`` naming a registered component; ``auto`` lets the registry pick for the
     device (``mdcore.registry.pick``)."""
     kwargs.setdefault("help", f"a registered {kind} (md plugins lists them), or auto.")
-    return click.option(flag or f"--{kind}", default="auto", show_default=True, **kwargs)
+    kwargs.setdefault("default", "auto")
+    return click.option(flag or f"--{kind}", show_default=True, **kwargs)
 
 
 def _to_fit_settings(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -> dict:
@@ -117,15 +118,15 @@ precision_option = click.option("--precision", type=click.Choice(["fp32", "bf16"
 SAMPLING = SampleConfig()
 
 
-def sampling_options(refine_what: str = "the offsets"):
+def sampling_options(refine_what: str = "the offsets", defaults: SampleConfig = SAMPLING):
     """``--sampler --steps --eta --batch --refine/--no-refine --cleanup/--raw --smooth``, with
-    :class:`SampleConfig`'s defaults; the verb receives them under those names, for
-    :func:`sample_config`."""
+    ``defaults`` (:class:`SampleConfig`'s own unless a verb has a preset); the verb receives
+    them under those names, for :func:`sample_config`."""
     options = [
-        component_option("sampler"),
+        component_option("sampler", default=defaults.sampler),
         click.option(
             "--steps",
-            default=SAMPLING.steps,
+            default=defaults.steps,
             show_default=True,
             type=int,
             help="Sampler steps of each pass (refinement runs a second pass).",
@@ -133,24 +134,24 @@ def sampling_options(refine_what: str = "the offsets"):
         click.option("--eta", type=click.FloatRange(0, 1), help="DDIM noise (0: deterministic)."),
         click.option(
             "--batch",
-            default=SAMPLING.batch,
+            default=defaults.batch,
             show_default=True,
             type=int,
             help="Samples per network call (a sample does not depend on it).",
         ),
         click.option(
             "--refine/--no-refine",
-            default=SAMPLING.refine,
+            default=defaults.refine,
             show_default=True,
             help=f"Regenerate {refine_what} with the rounded SDFs held fixed.",
         ),
         click.option(
             "--cleanup/--raw",
-            default=SAMPLING.cleanup is not None,
+            default=defaults.cleanup is not None,
             show_default=True,
             help="Remove small parts (and smooth, as --smooth says); --raw: the mesh as extracted.",
         ),
-        smooth_option(SAMPLING.cleanup.smoother if SAMPLING.cleanup else "none"),
+        smooth_option(defaults.cleanup.smoother if defaults.cleanup else "none"),
     ]
 
     def decorate(command):

@@ -347,9 +347,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="onnxruntime threads (default: its own choice)",
     )
     parser.add_argument(
-        "--no-refine", action="store_true", help="keep the first pass's offsets (no second pass)"
+        "--refine",
+        action=argparse.BooleanOptionalAction,
+        default=defaults.refine,
+        help="a second pass regenerates the offsets with the rounded SDFs held fixed "
+        f"(default: {'on' if defaults.refine else 'off'})",
     )
-    parser.add_argument("--raw", action="store_true", help="no small-part removal or smoothing")
+    parser.add_argument("--raw", action="store_true", help="no small-part removal")
     parser.add_argument(
         "--overwrite", action="store_true", help="write into an --out that holds sample_* meshes"
     )
@@ -372,7 +376,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             sampler=args.sampler,
             steps=args.steps,
             batch=args.batch,
-            refine=not args.no_refine,
+            refine=args.refine,
             cleanup=defaults.cleanup if not args.raw else None,
         )
         pipeline = OnnxModel.load(args.model, threads=args.threads).pipeline(config)

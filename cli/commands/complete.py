@@ -16,10 +16,14 @@ from md_cli.options import (
     sample_config,
     sampling_options,
 )
+from mdcore.diffusion.config import SampleConfig
 from mdcore.errors import MdError
 from mdcore.fit.config import ORBIT_ELEVATION_DEG, ORBIT_VIEWS, PRESETS
 
 LOG = "complete.jsonl"
+#: md complete's sampling: DDIM 100 with refinement, as before md sample's few-step default
+#: (replacement conditioning was not part of that sweep, docs/generation.md)
+COMPLETION = SampleConfig(sampler="ddim", steps=100, refine=True)
 RERUN = "the same command with --overwrite starts again"
 
 
@@ -54,7 +58,7 @@ RERUN = "the same command with --overwrite starts again"
 )
 @click.option("--n", "count", default=4, show_default=True, type=click.IntRange(1))
 @click.option("--seed", default=0, show_default=True, type=SEED)
-@sampling_options("the unknown offsets")
+@sampling_options("the unknown offsets", COMPLETION)
 @click.option(
     "--free-last",
     default=0,

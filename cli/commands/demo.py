@@ -16,8 +16,8 @@ import click
 from md_cli.options import SEED, device_option
 from mdcore.diffusion.config import SampleConfig
 
-#: how the demo samples (fewer steps than md sample's default: a minute on a laptop CPU)
-DEMO = SampleConfig.preset("demo")
+#: how the demo samples: md sample's defaults
+DEMO = SampleConfig()
 #: --from-scratch holds out this share of its shapes as the test split
 SCRATCH_TEST_FRACTION = 0.25
 
@@ -42,7 +42,7 @@ def _md(verb: str, *args: object, **options: object) -> None:
     default=DEMO.steps,
     show_default=True,
     type=int,
-    help="Sampler steps (refinement runs as many again): SampleConfig's demo preset.",
+    help="Sampler steps: md sample's default (SampleConfig).",
 )
 @click.option("--seed", default=0, show_default=True, type=SEED)
 @click.option(

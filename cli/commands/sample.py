@@ -68,15 +68,21 @@ def command(
     --batch): the same seed gives the same files on the same device. Ctrl-C keeps the
     finished samples; --resume (same SEED, sampler and steps) makes the ones OUT lacks.
 
+    The defaults (auto: DPM-Solver++, 10 steps, no refinement, small parts removed) scored
+    within noise of the paper's DDIM 100 + refinement at a twentieth of its network calls
+    (docs/generation.md); --sampler ddim --steps 100 --refine --smooth laplacian runs the
+    paper's.
+
     A RUN ending in .onnx is sampled by the torch-free runtime (numpy + onnxruntime on the
     CPU, the model.json beside it read for grid and schedule); with a deterministic sampler
-    (ddim, eta 0) it gives the run's shapes. --precision, --no-ema and --compile do not apply
-    to it: the export fixed the first two, and onnxruntime runs it.
+    (the default, or ddim at eta 0) it gives the run's shapes. --precision, --no-ema and
+    --compile do not apply to it: the export fixed the first two, and onnxruntime runs it.
 
     \b
     Example:
       md sample --n 8 --out chairs
       md sample runs/chairs --n 16 --out samples
+      md sample runs/chairs --sampler ddim --steps 100 --refine --smooth laplacian -o paper
       md sample runs/chairs --n 64 --sampler ddpm --steps 1000 --batch 32 --device cuda -o s
       md sample runs/chairs --n 512 --batch 16 --device cuda --precision bf16 --compile -o s
       md sample runs/chairs --n 512 --batch 16 --device cuda --resume -o s

@@ -4,10 +4,10 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, ClassVar, Self
+from typing import Any, ClassVar
 
 from mdcore.config import StrictConfig
-from mdcore.errors import FieldError, MdError
+from mdcore.errors import FieldError
 from mdcore.geometry.cleanup import SAMPLE_CLEANUP, CleanupConfig
 
 #: the largest seed a sample takes: sample i of a run draws from seed + i, which a
@@ -29,23 +29,17 @@ class SampleConfig(StrictConfig):
     """
 
     KIND: ClassVar[str] = "sampling config"
-    #: named settings: ``demo`` is what ``md demo`` samples with (a minute on a laptop CPU)
-    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {"default": {}, "demo": {"steps": 30}}
 
+    # the defaults (auto: DPM-Solver++, 10 steps, one pass, small parts removed) are the
+    # cheapest setting within noise of the paper's DDIM 100 + refinement on the benchmark
+    # (docs/generation.md, "Few steps")
     sampler: str = "auto"
-    steps: int = 100
+    steps: int = 10
     options: dict[str, Any] = dataclasses.field(default_factory=dict)
-    refine: bool = True
+    refine: bool = False
     cleanup: CleanupConfig | None = SAMPLE_CLEANUP
     batch: int = 8
 
     def __post_init__(self) -> None:
         if isinstance(self.batch, bool) or not isinstance(self.batch, int) or self.batch < 1:
             raise FieldError("batch", self.batch, "must be an integer of at least 1")
-
-    @classmethod
-    def preset(cls, name: str, **overrides: Any) -> Self:
-        """The preset ``name`` with some fields replaced, e.g. ``preset("demo", batch=4)``."""
-        if name not in cls.PRESETS:
-            raise MdError(f"unknown sampling preset {name!r}; known: {', '.join(cls.PRESETS)}")
-        return dataclasses.replace(cls(**cls.PRESETS[name]), **overrides)

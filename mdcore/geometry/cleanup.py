@@ -65,8 +65,10 @@ CLEANUPS: dict[str, CleanupConfig] = {
 #: (docs/generation.md, "Clean-up")
 RECORD_CLEANUP: CleanupConfig | None = None
 
-#: ``md sample``'s (and complete's, interpolate's): the paper's until the samples are measured
-SAMPLE_CLEANUP = CLEANUPS["laplacian"]
+#: ``md sample``'s (and complete's, interpolate's): components only; on the bundled model's
+#: samples the filter took the valid share from 66% to 94%, and no smoother moved MMD or
+#: 1-NNA out of the others' intervals (docs/generation.md, "Clean-up")
+SAMPLE_CLEANUP = CLEANUPS["none"]
 
 
 def _like(mesh: Mesh, verts: np.ndarray, faces: np.ndarray, keep: np.ndarray | None) -> Mesh:

@@ -66,8 +66,9 @@ class DPMSolverPlusPlusSampler(SamplerBase):
         ``lower_order_final`` off).
     """
 
-    #: below DDIM's 20, so ``auto`` keeps DDIM until a measured sweep decides the default
-    priority = 10
+    #: above DDIM's 20: ``auto`` picks it; 10 steps scored within noise of DDIM 100 on the
+    #: 101-chair benchmark (docs/generation.md, "Few steps")
+    priority = 30
 
     #: no step adds noise: a sample is a smooth function of its starting noise
     deterministic = True

@@ -178,7 +178,7 @@ def test_a_seed_out_of_range_is_a_usage_error(exported, tmp_path, seed, capsys):
 
 def test_the_progress_bar_counts_every_denoiser_step(exported, tmp_path):
     args = [str(exported.onnx), "-o", str(tmp_path / "o"), "--n", "3", "--batch", "2"]
-    code, err = _main_stderr([*args, "--steps", "2"])
+    code, err = _main_stderr([*args, "--steps", "2", "--refine"])
     # two batches x 2 steps x 2 passes (the refinement is the second)
     assert code == 0 and "8/8" in err.splitlines()[-1], err
     code, err = _main_stderr([*args, "--steps", "3", "--no-refine"])

@@ -26,7 +26,7 @@ def test_bench_onnx_tables(tiny_unet_run):
     header, row = runtime
     assert header.split()[:3] == ["n", "sampler", "steps"]
     n, sampler, steps, sample, extract, total = row.split()[:6]
-    assert (n, sampler, steps) == ("2", "ddim", "2")
+    assert (n, sampler, steps) == ("2", "dpm-solver-pp", "2")  # auto
     assert float(sample) > 0 and float(extract) > 0
     assert abs(float(total) - float(sample) - float(extract)) <= 0.00015
     assert row.endswith("2 of 2 non-empty")

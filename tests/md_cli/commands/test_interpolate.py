@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
+import trimesh
 from click.testing import CliRunner
 
 from md_cli.main import build_cli
@@ -65,9 +67,12 @@ def test_interpolate_ends_at_the_md_sample_shapes_of_the_seeds(cli, tiny_unet_ru
         assert torch.equal(
             state(out / f"frame_{frame:04d}.safetensors"), state(plain / "sample_0000.safetensors")
         )
-        assert (out / f"frame_{frame:04d}.obj").read_bytes() == (
-            plain / "sample_0000.obj"
-        ).read_bytes()
+        # the same faces; vertices within float32 rounding, since a batch of 4 frames and
+        # one of 1 sample reduce in different orders
+        lerp = trimesh.load(out / f"frame_{frame:04d}.obj", process=False)
+        alone = trimesh.load(plain / "sample_0000.obj", process=False)
+        assert np.array_equal(lerp.faces, alone.faces)
+        np.testing.assert_allclose(lerp.vertices, alone.vertices, rtol=0, atol=1e-6)
     assert not torch.equal(
         state(out / "frame_0001.safetensors"), state(out / "frame_0000.safetensors")
     )

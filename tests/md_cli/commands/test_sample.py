@@ -33,7 +33,7 @@ def test_sample_writes_meshes_records_preview_and_a_log(cli, tiny_unet_run, tmp_
     sample(cli, tiny_unet_run, tmp_path, "--n", "3", "--steps", "4", "--batch", "2", "--raw")
     lines = [json.loads(line) for line in (tmp_path / "samples.jsonl").read_text().splitlines()]
     assert [line["seed"] for line in lines] == [0, 1, 2]
-    assert {line["sampler"] for line in lines} == {"ddim"} and lines[0]["steps"] == 4
+    assert {line["sampler"] for line in lines} == {"dpm-solver-pp"} and lines[0]["steps"] == 4
     assert (tmp_path / "preview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     for line in lines:
         record = load_record(tmp_path / line["record"])
@@ -231,8 +231,8 @@ def test_resume_remakes_a_sample_whose_files_or_line_a_kill_cut(cli, tiny_unet_r
 def test_resume_with_other_settings_or_seeds_is_one_line(cli, tiny_unet_run, tmp_path):
     sample(cli, tiny_unet_run, tmp_path, "--n", "2", "--steps", "2", "--no-preview")
     for args, made in (
-        (["--steps", "3"], "sampler ddim, steps 2, refine True, seed 0"),
-        (["--steps", "2", "--seed", "7"], "sampler ddim, steps 2, refine True, seed 0"),
+        (["--steps", "3"], "sampler dpm-solver-pp, steps 2, refine False, seed 0"),
+        (["--steps", "2", "--seed", "7"], "sampler dpm-solver-pp, steps 2, refine False, seed 0"),
     ):
         result = CliRunner().invoke(
             cli, ["sample", str(tiny_unet_run), "-o", str(tmp_path), "--resume", "--n", "2", *args]

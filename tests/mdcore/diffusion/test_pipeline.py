@@ -17,6 +17,7 @@ from mdcore.diffusion.pipeline import Condition, Pipeline
 from mdcore.diffusion.sampler import build_sampler
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.errors import FieldError, MdError
+from mdcore.geometry.cleanup import CLEANUPS
 from mdcore.geometry.hull import close_at_hull
 from mdcore.geometry.marching_tets_numpy import NumpyMarchingTets
 
@@ -166,8 +167,13 @@ def test_a_pipeline_built_from_a_sampler_factory_records_its_name_and_options():
 
 def test_the_sampling_defaults_have_one_source():
     defaults = SampleConfig()
-    assert (defaults.sampler, defaults.steps, defaults.batch) == ("auto", 100, 8)
-    assert SampleConfig.preset("demo") == SampleConfig(steps=30)
+    assert (defaults.sampler, defaults.steps, defaults.refine, defaults.batch) == (
+        "auto",
+        10,
+        False,
+        8,
+    )
+    assert defaults.cleanup == CLEANUPS["none"]  # components only
     assert SampleConfig.from_dict(SampleConfig(options={"eta": 0.2}).to_dict()) == SampleConfig(
         options={"eta": 0.2}
     )

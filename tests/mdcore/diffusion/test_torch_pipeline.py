@@ -48,7 +48,7 @@ def test_the_predictor_moves_host_arrays_to_its_device_and_back():
 def test_from_run_resolves_auto_once_and_records_where_samples_come_from(tiny_unet_run):
     pipeline = from_run(tiny_unet_run, SampleConfig(steps=3))
     checkpoint = load_checkpoint(tiny_unet_run)
-    assert pipeline.config.sampler == "ddim" and pipeline.sampler.deterministic
+    assert pipeline.config.sampler == "dpm-solver-pp" and pipeline.sampler.deterministic
     assert pipeline.about == {"run": str(tiny_unet_run), "step": checkpoint.config.step}
     assert pipeline.grid.key == checkpoint.grid.key
     assert pipeline.deform_scale == checkpoint.config.deform_scale

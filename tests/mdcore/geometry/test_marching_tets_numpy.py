@@ -7,7 +7,7 @@ import torch
 from md_plugins.extractors.marching_tets_extractor import MarchingTets
 from md_plugins.grids.bcc import build
 from mdcore.errors import MdError
-from mdcore.geometry.cleanup import CleanupConfig, postprocess
+from mdcore.geometry.cleanup import CLEANUPS, postprocess
 from mdcore.geometry.marching_tets_numpy import extract_numpy
 from mdcore.geometry.mesh import Mesh
 
@@ -83,7 +83,8 @@ def test_cleanup_takes_numpy_meshes_and_agrees_with_torch(grid):
     sdf, positions = _random_state(grid, 0)
     (mesh,) = extract_numpy(grid, sdf[1:2], positions[1:2])
     torch_mesh = Mesh(torch.from_numpy(mesh.verts), torch.from_numpy(mesh.faces))
-    a, b = postprocess(mesh, CleanupConfig()), postprocess(torch_mesh, CleanupConfig())
+    smooth = CLEANUPS["taubin"]
+    a, b = postprocess(mesh, smooth), postprocess(torch_mesh, smooth)
     assert isinstance(a.verts, np.ndarray) and a.verts.dtype == np.float32
     np.testing.assert_array_equal(a.faces, b.faces.numpy())
     np.testing.assert_allclose(a.verts, b.verts.numpy(), atol=1e-7)
