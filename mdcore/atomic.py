@@ -110,9 +110,14 @@ def fsync_dir(folder: str | os.PathLike) -> None:
         os.close(fd)
 
 
+def temp_name(path: Path) -> Path:
+    """``.NAME.TOKEN.tmp`` beside ``path``: a name :data:`TEMP_PATTERN` matches."""
+    return path.parent / f".{path.name[:_MAX_STEM]}.{secrets.token_hex(8)}.tmp"
+
+
 def _create_temp(path: Path) -> Path:
     """A new, empty temp file beside ``path``; the OS applies the umask to mode 0o666."""
-    tmp = path.parent / f".{path.name[:_MAX_STEM]}.{secrets.token_hex(8)}.tmp"
+    tmp = temp_name(path)
     try:
         os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
     except OSError as exc:
@@ -120,7 +125,8 @@ def _create_temp(path: Path) -> Path:
     return tmp
 
 
-def _fsync_file(path: Path) -> None:
+def fsync_file(path: Path) -> None:
+    """Make a file's contents durable."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -141,7 +147,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path
         mode = stat.S_IMODE((path if path.is_file() else tmp).stat().st_mode)
         write(tmp)
         os.chmod(tmp, mode)  # also for writers that recreate the file instead of opening it
-        _fsync_file(tmp)
+        fsync_file(tmp)
         os.replace(tmp, path)
         fsync_dir(path.parent)
     except BaseException as exc:

@@ -16,29 +16,15 @@ way: it leaves its final name at once, then its files go.
 from __future__ import annotations
 
 import os
-import secrets
 import shutil
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from mdcore.atomic import fsync_dir, make_dirs, write_error
+from mdcore.atomic import fsync_dir, fsync_file, make_dirs, temp_name, write_error
 from mdcore.train.manifest import MANIFEST, CheckpointManifest, file_digest
 
 #: writes a new file at the path it is given (the commit fsyncs it)
 FileWriter = Callable[[Path], None]
-
-
-def _temp_name(final: Path) -> Path:
-    """``.NAME.TOKEN.tmp`` beside ``final``: the temp-name pattern of :mod:`mdcore.atomic`."""
-    return final.parent / f".{final.name}.{secrets.token_hex(8)}.tmp"
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _write_new(path: Path, data: bytes) -> None:
@@ -63,7 +49,7 @@ def commit_folder(
         path under its final name; the temp folder is gone.
     """
     parent = make_dirs(final.parent)
-    tmp = _temp_name(final)
+    tmp = temp_name(final)
     try:
         os.mkdir(tmp)
     except OSError as exc:
@@ -77,7 +63,7 @@ def commit_folder(
                 _write_new(tmp / name, content)
             else:
                 content(tmp / name)
-                _fsync(tmp / name)
+                fsync_file(tmp / name)
             digests[name] = file_digest(tmp / name)
         failing = final / MANIFEST
         manifest = CheckpointManifest(run_id=run_id, step=step, files=digests)
@@ -99,7 +85,7 @@ def remove_folder(folder: Path) -> None:
 
     :raises WriteError: it cannot be renamed (a folder md may not write).
     """
-    tmp = _temp_name(folder)
+    tmp = temp_name(folder)
     try:
         os.rename(folder, tmp)
     except OSError as exc:
