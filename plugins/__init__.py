@@ -22,5 +22,6 @@ BUILTIN_MODULES: tuple[str, ...] = (
     "md_plugins.samplers.euler_maruyama",
     "md_plugins.samplers.dpm_solver",
     "md_plugins.denoisers.unet3d",
+    "md_plugins.denoisers.unet3d_bcc",
     "md_plugins.denoisers.gnn",
 )

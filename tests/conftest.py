@@ -101,7 +101,7 @@ def tiny_dataset(tmp_path_factory):
     return synthetic_dataset(tmp_path_factory.mktemp("tiny-data"))
 
 
-@pytest.fixture(scope="session", params=["unet3d", "gnn"])
+@pytest.fixture(scope="session", params=["unet3d", "unet3d-bcc", "gnn"])
 def tiny_run(request, tiny_dataset, tmp_path_factory):
     """A trained run of each denoiser's tiny preset on ``tiny_dataset`` (a few steps)."""
     from tests.runs import train_tiny

@@ -73,18 +73,40 @@ def step_flops(model: torch.nn.Module, x: torch.Tensor) -> int:
     return counter.get_total_flops()
 
 
+def activation_bytes(model: torch.nn.Module, x: torch.Tensor) -> int:
+    """Bytes of the tensors one forward pass on ``x`` [B, V, 4] keeps for its backward, the
+    weights not counted: a training step's activation memory, on any device (each storage
+    counted once)."""
+    weights = {w.untyped_storage().data_ptr() for w in model.parameters()}
+    kept: dict[int, int] = {}
+
+    def pack(tensor: torch.Tensor) -> torch.Tensor:
+        storage = tensor.untyped_storage()
+        if storage.data_ptr() not in weights:
+            kept[storage.data_ptr()] = storage.nbytes()
+        return tensor
+
+    t = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
+        loss = model(x, t).float().square().mean()
+    loss.backward()
+    model.zero_grad(set_to_none=True)
+    return sum(kept.values())
+
+
 @dataclasses.dataclass
 class Row:
     labels: dict[str, str]
     ms: float = 0.0
     flops: int = 0
     peak_mib: float | None = None
+    activations: int = 0
     peak: tuple[float, str] | None = None
     note: str = ""
 
     def cells(self) -> list[str]:
         if self.note:
-            return [*self.labels.values(), *["-"] * 6, self.note]
+            return [*self.labels.values(), *["-"] * 7, self.note]
         batch = int(self.labels["batch"])
         achieved = self.flops / (self.ms * 1e-3) / 1e12
         mfu = f"{100 * achieved / self.peak[0]:.1f}%" if self.peak else "-"
@@ -95,6 +117,7 @@ class Row:
             f"{self.ms:.1f}",
             f"{batch / (self.ms * 1e-3):.2f}",
             memory,
+            f"{self.activations / 2**20:.1f}",
             f"{self.flops / 1e9:.4g}",
             f"{achieved:.3g}",
             mfu,
@@ -102,7 +125,10 @@ class Row:
         ]
 
 
-HEADER = ["ms/step", "samples/s", "peak MiB", "GFLOP/step", "TFLOP/s", "MFU", "peak TFLOP/s"]
+HEADER = [
+    *("ms/step", "samples/s", "peak MiB", "act MiB", "GFLOP/step", "TFLOP/s", "MFU"),
+    "peak TFLOP/s",
+]
 
 
 def time_training(
@@ -123,6 +149,7 @@ def time_training(
         model = factory(grid, factory.config_class.preset(preset)).to(device)
         x = random_grids(config.batch, grid.num_verts, device)
         row.flops = step_flops(model, x)
+        row.activations = activation_bytes(model, x)
         trainer = Trainer(model, NoiseSchedule(), config, device)
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
@@ -168,11 +195,12 @@ def command(
 
     ms/step is the median of --steps steps after --warmup steps (CUDA synchronised): noise,
     forward, backward, gradient clipping, Adam and the EMA update. samples/s is batch over
-    that. peak MiB is torch.cuda.max_memory_allocated (CPU: -). GFLOP/step counts the
-    network's forward and backward FLOPs with torch.utils.flop_counter; MFU is TFLOP/s over
-    the device's dense peak: --peak-tflops, else a table of known GPUs (H100, H200, A100;
-    bf16 rows against the bf16 peak, fp32 rows against TF32, which cuDNN uses for fp32
-    convolutions by default). On a CPU or an unknown GPU the peak and MFU are "-".
+    that. peak MiB is torch.cuda.max_memory_allocated (CPU: -); act MiB, on any device, the
+    tensors one forward pass keeps for its backward (the weights not counted). GFLOP/step
+    counts the network's forward and backward FLOPs with torch.utils.flop_counter; MFU is
+    TFLOP/s over the device's dense peak: --peak-tflops, else a table of known GPUs (H100,
+    H200, A100; bf16 rows against the bf16 peak, fp32 rows against TF32, which cuDNN uses for
+    fp32 convolutions by default). On a CPU or an unknown GPU the peak and MFU are "-".
     Use --warmup 10 or more with --compile: the first steps compile.
 
     \b

@@ -57,10 +57,11 @@ class DenoiserConfig(StrictConfig):
 
     @classmethod
     def resolve(cls, config: DenoiserConfig | None) -> Self:
-        """``config`` itself, or the default preset for ``None``; another class is an error."""
+        """``config`` itself, or the default preset for ``None``; another class (a subclass
+        too: its fields may mean other things) is an error."""
         if config is None:
             return cls.preset(cls.DEFAULT_PRESET)
-        if not isinstance(config, cls):
+        if type(config) is not cls:
             raise MdError(
                 f"expected a {cls.__name__}, got {type(config).__name__}; build one with "
                 f"{cls.__name__}.preset(name) (presets: {', '.join(sorted(cls.PRESETS))})"

@@ -23,8 +23,17 @@ from torch import nn
 from md_plugins.denoisers.channels_last import GroupNorm, cuda_channels_last, heads_to_volume
 from md_plugins.denoisers.layers import GRID_CHANNELS, TimestepEmbedding, check_inputs, zero_init
 from md_plugins.denoisers.unet3d import UNet3DConfig
+from md_plugins.denoisers.unet3d_bcc import UNet3DBCCConfig
 from mdcore.errors import MdError
-from mdcore.geometry.lattice import flat_index, from_lattice, site_mask, to_lattice
+from mdcore.geometry.lattice import (
+    flat_index,
+    from_lattice,
+    from_sublattices,
+    site_mask,
+    sublattice_index,
+    to_lattice,
+    to_sublattices,
+)
 from mdcore.geometry.tetgrid import TetGrid
 
 
@@ -101,12 +110,16 @@ class Downsample(nn.Module):
 
 
 class Upsample(nn.Module):
+    """Nearest-neighbour upsampling to the finer level's size, then a convolution."""
+
     def __init__(self, channels: int) -> None:
         super().__init__()
         self.conv = nn.Conv3d(channels, channels, 3, padding=1)
 
-    def forward(self, h: torch.Tensor) -> torch.Tensor:
-        return self.conv(F.interpolate(h, scale_factor=2.0, mode="nearest"))
+    def forward(self, h: torch.Tensor, size: torch.Size) -> torch.Tensor:
+        """:param h: [B, C, D, D, D]. :param size: the finer level's (D', D', D'), 2D or
+        2D - 1 (a stride-2 convolution rounds odd sizes up). :returns: [B, C, D', D', D']."""
+        return self.conv(F.interpolate(h, size=tuple(size), mode="nearest"))
 
 
 class Level(nn.Module):
@@ -134,23 +147,23 @@ class UNet3D(nn.Module):
     #: activation (:mod:`md_plugins.denoisers.channels_last`). The [B, V, 4] interface is
     #: alike either way.
     channels_last: frozenset[str] = frozenset({"cpu"})
+    config_class: type[UNet3DConfig] = UNet3DConfig
+    #: channels per cell of the volume the network reads: the values and the site mask
+    in_channels = GRID_CHANNELS + 1
+    #: channels per cell of the volume it writes
+    out_channels = GRID_CHANNELS
 
     def __init__(self, grid: TetGrid, config: UNet3DConfig | None = None) -> None:
         super().__init__()
-        cfg = UNet3DConfig.resolve(config)
+        cfg = self.config_class.resolve(config)
         self.grid = grid
         self.config = cfg
-        self.pad = cfg.padded_resolution(grid.resolution) - grid.resolution
         attend = [size in cfg.attn_resolutions for size in cfg.level_sizes(grid.resolution)]
         emb_dim = 4 * cfg.width
         # on the default device, so that `with torch.device(...)` builds the whole network there
-        device = torch.get_default_device()
-        mask = site_mask(grid, device).to(torch.float32)[None, None]
-        self.register_buffer("mask", mask, persistent=False)  # [1, 1, R, R, R]
-        # kept, not looked up per call: a compiled forward guards on what it reads
-        self.register_buffer("sites", flat_index(grid, device), persistent=False)  # [V]
+        self._register_embedding(grid, torch.get_default_device())
         self.embed_time = TimestepEmbedding(cfg.width, emb_dim)
-        self.conv_in = nn.Conv3d(GRID_CHANNELS + 1, cfg.width, 3, padding=1)
+        self.conv_in = nn.Conv3d(self.in_channels, cfg.width, 3, padding=1)
         self.encoder, skips = _encoder(cfg, emb_dim, attend)
         top = cfg.level_channels()[-1]
         self.middle = nn.ModuleList(
@@ -160,30 +173,44 @@ class UNet3D(nn.Module):
         self.out = nn.Sequential(
             GroupNorm(cfg.groups, cfg.width),
             nn.SiLU(),
-            zero_init(nn.Conv3d(cfg.width, GRID_CHANNELS, 3, padding=1)),
+            zero_init(nn.Conv3d(cfg.width, self.out_channels, 3, padding=1)),
         )
+
+    def _register_embedding(self, grid: TetGrid, device: torch.device) -> None:
+        self.pad = self.config.padded_resolution(grid.resolution) - grid.resolution
+        mask = site_mask(grid, device).to(torch.float32)[None, None]
+        self.register_buffer("mask", mask, persistent=False)  # [1, 1, R, R, R]
+        # kept, not looked up per call: a compiled forward guards on what it reads
+        self.register_buffer("sites", flat_index(grid, device), persistent=False)  # [V]
 
     def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """:param x: [B, V, 4] noisy grids. :param t: [B] int64. :returns: eps [B, V, 4]."""
         check_inputs(self.grid, x, t)
         emb = self.embed_time(t)
-        skips = self._encode(self._lattice_input(x), emb)
+        skips = self._encode(self._layout(self._volume(x)), emb)
         h = skips[-1]
         for stage in self.middle:
             h = stage(h, emb)
-        h = self.out(self._decode(h, skips, emb))
-        r = self.grid.resolution
-        return from_lattice(self.grid, h[:, :, :r, :r, :r], self.sites)
+        return self._vertices(self.out(self._decode(h, skips, emb)))
 
-    def _lattice_input(self, x: torch.Tensor) -> torch.Tensor:
+    def _volume(self, x: torch.Tensor) -> torch.Tensor:
         """[B, 5, P, P, P]: the values at their sites, zeros elsewhere, and the site mask."""
         mask = self.mask.expand(x.shape[0], -1, -1, -1, -1)
         values = to_lattice(self.grid, x, self.sites)
-        lattice = F.pad(torch.cat([values, mask], dim=1), (0, self.pad) * 3)
+        return F.pad(torch.cat([values, mask], dim=1), (0, self.pad) * 3)
+
+    def _vertices(self, h: torch.Tensor) -> torch.Tensor:
+        """[B, V, 4] read from the output volume [B, 4, P, P, P] at the sites."""
+        r = self.grid.resolution
+        return from_lattice(self.grid, h[:, :, :r, :r, :r], self.sites)
+
+    def _layout(self, volume: torch.Tensor) -> torch.Tensor:
+        """``volume`` channels-last where the weights or the device want it, else
+        channels-first."""
         weights_last = self.conv_in.weight.is_contiguous(memory_format=torch.channels_last_3d)
-        if weights_last or lattice.device.type in self.channels_last:
-            return lattice.contiguous(memory_format=torch.channels_last_3d)
-        return lattice
+        if weights_last or volume.device.type in self.channels_last:
+            return volume.contiguous(memory_format=torch.channels_last_3d)
+        return volume.contiguous()
 
     def _encode(self, h: torch.Tensor, emb: torch.Tensor) -> list[torch.Tensor]:
         """Every encoder activation the decoder reads, finest first; the last is the coarsest."""
@@ -198,12 +225,12 @@ class UNet3D(nn.Module):
     def _decode(
         self, h: torch.Tensor, skips: list[torch.Tensor], emb: torch.Tensor
     ) -> torch.Tensor:
-        """Consumes ``skips`` coarsest first; returns [B, width, P, P, P]."""
+        """Consumes ``skips`` coarsest first; returns [B, width, P, P, P] (the input's size)."""
         for level in self.decoder:
             for stage in level.stages:
                 h = stage(torch.cat([h, skips.pop()], dim=1), emb)
             if level.resample is not None:
-                h = level.resample(h)
+                h = level.resample(h, skips[-1].shape[2:])
         return h
 
 
@@ -243,3 +270,33 @@ def _decoder(
             c = channels[i]
         levels.append(Level(stages, Upsample(c) if i > 0 else None))
     return nn.ModuleList(levels)
+
+
+class UNet3DBCC(UNet3D):
+    """The U-Net on a BCC grid's two sublattices: ``UNet3DBCC(grid, config)``, the same
+    ``forward(x [B, V, 4], t [B])``.
+
+    The volume is [B, 8, S, S, S] (:func:`~mdcore.geometry.lattice.to_sublattices`,
+    S = R / 2): the even site's four values and the odd site's in every cell, so there is no
+    mask to read (only the two corners no tet reaches are empty, zeros like the convolutions'
+    own padding). Levels halve S rounding up, so no size needs padding.
+
+    :param grid: a BCC grid.
+    :param config: a :class:`UNet3DBCCConfig`; ``None`` means the ``small`` preset.
+    """
+
+    config_class = UNet3DBCCConfig
+    in_channels = 2 * GRID_CHANNELS
+    out_channels = 2 * GRID_CHANNELS
+
+    def _register_embedding(self, grid: TetGrid, device: torch.device) -> None:
+        rows = torch.from_numpy(sublattice_index(grid)).to(device)
+        self.register_buffer("sites", rows, persistent=False)  # [V]
+
+    def _volume(self, x: torch.Tensor) -> torch.Tensor:
+        """[B, 8, S, S, S]: the two sublattices' values stacked as channels."""
+        return to_sublattices(self.grid, x, self.sites)
+
+    def _vertices(self, h: torch.Tensor) -> torch.Tensor:
+        """[B, V, 4] read from the output volume [B, 8, S, S, S]."""
+        return from_sublattices(self.grid, h, self.sites)

@@ -93,7 +93,7 @@ def test_failed_parity_writes_nothing(tiny_run, tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.onnx"]
 
 
-@pytest.mark.parametrize("tiny_run", ["unet3d"], indirect=True)
+@pytest.mark.parametrize("tiny_run", ["unet3d", "unet3d-bcc"], indirect=True)
 def test_fp16_unet_runs_in_onnxruntime(tiny_run, tmp_path):
     meta_path, parity = export_onnx(tiny_run, tmp_path / "half.onnx", dtype="fp16")
     meta = json.loads(meta_path.read_text())

@@ -7,7 +7,7 @@ import re
 import torch
 from click.testing import CliRunner
 
-from md_cli.bench.train import known_peak
+from md_cli.bench.train import activation_bytes, known_peak
 from md_cli.main import build_cli
 from mdcore.torch_threads import one_torch_thread
 
@@ -24,15 +24,18 @@ def test_table_has_one_row_per_setting_with_flops_and_no_cpu_peak():
     header, *rows = [re.split(r"\s{2,}", line) for line in result.stdout.strip().splitlines()]
     assert header == [
         *("grid", "denoiser", "batch", "precision", "compile", "device", "ms/step"),
-        *("samples/s", "peak MiB", "GFLOP/step", "TFLOP/s", "MFU", "peak TFLOP/s"),
+        *("samples/s", "peak MiB", "act MiB", "GFLOP/step", "TFLOP/s", "MFU", "peak TFLOP/s"),
     ]
     assert [row[:3] for row in rows] == [["bcc-8", "gnn/tiny", "1"], ["bcc-8", "gnn/tiny", "2"]]
-    one, two = (float(row[9]) for row in rows)
+    one, two = (float(row[10]) for row in rows)
     # per-sample FLOPs double; the edge-offset embedding is shared by the batch
     assert one > 0 and 1.5 * one < two < 2 * one
     for row in rows:
         assert float(row[6]) > 0 and row[8] == "-"  # no CUDA memory on the CPU
-        assert row[11:] == ["-", "- (unknown)"]  # MFU and peak
+        assert row[12:] == ["-", "- (unknown)"]  # MFU and peak
+    # activations grow with the batch; the edge-offset embedding is shared
+    act_one, act_two = (float(row[9]) for row in rows)
+    assert act_one > 0 and 1.5 * act_one < act_two <= 2 * act_one
 
 
 def test_peaks_come_from_the_device_name_and_precision(monkeypatch):
@@ -65,3 +68,19 @@ def test_an_unknown_preset_is_one_error_line_before_any_timing():
     assert result.output.splitlines() == [
         "Error: unknown GNNConfig preset 'paper'; known presets: small, tiny"
     ]
+
+
+def test_activation_bytes_are_what_a_forward_keeps_for_its_backward():
+    # w * x keeps x for the weight's gradient, sin keeps its input, the loss's square the
+    # output; the weight is not counted
+    class Scale(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.ones(1))
+
+        def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            return (self.w * x).sin()
+
+    x = torch.randn(3, 100, 4)
+    # three tensors of 1,200 float32 each; the float() of the loss is a no-op
+    assert activation_bytes(Scale(), x) == 3 * x.numel() * 4

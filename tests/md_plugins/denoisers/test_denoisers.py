@@ -16,20 +16,22 @@ from scipy.sparse.csgraph import shortest_path
 from torch import nn
 
 import mdcore
-from md_plugins.denoisers import gnn, unet3d
+from md_plugins.denoisers import gnn, unet3d, unet3d_bcc
 from md_plugins.denoisers.gnn import GNNConfig
 from md_plugins.denoisers.gnn_network import GNN
 from md_plugins.denoisers.unet3d import UNet3DConfig
-from md_plugins.denoisers.unet3d_network import SelfAttention, UNet3D
+from md_plugins.denoisers.unet3d_bcc import UNet3DBCCConfig
+from md_plugins.denoisers.unet3d_network import SelfAttention, UNet3D, UNet3DBCC
 from md_plugins.grids.bcc import bcc_grid
 from mdcore.diffusion.denoiser import Denoiser, DenoiserFactory
 from mdcore.errors import MdError
 from mdcore.geometry.lattice import site_mask
 
-DENOISERS = [UNet3D, GNN]
-CONFIGS = [UNet3DConfig, GNNConfig]
+DENOISERS = [UNet3D, UNet3DBCC, GNN]
+CONFIGS = [UNet3DConfig, UNet3DBCCConfig, GNNConfig]
 CONFIG_OF = dict(zip(DENOISERS, CONFIGS, strict=True))
-NAME_OF = {UNet3D: "unet3d", GNN: "gnn"}
+NAME_OF = {UNet3D: "unet3d", UNet3DBCC: "unet3d-bcc", GNN: "gnn"}
+UNETS = [UNet3D, UNet3DBCC]
 
 
 def tiny(cls, grid, **overrides) -> nn.Module:
@@ -144,6 +146,46 @@ def test_unet_reads_each_vertex_output_at_its_own_site(r, overrides):
     assert torch.equal(eps[:, :, :3], expected.expand(2, -1, -1))
 
 
+@pytest.mark.parametrize("r", [8, 10, 24])
+def test_bcc_unet_sees_both_sublattices_in_every_cell_without_padding(r):
+    grid = bcc_grid(r)
+    model = tiny(UNet3DBCC, grid, channel_mult=(1, 2, 2))  # at R=10: levels 5, 3, 2
+    seen = []
+    model.conv_in.register_forward_pre_hook(lambda _, args: seen.append(args[0]))
+    x = torch.randn(2, grid.num_verts, 4)
+    with torch.no_grad():
+        eps = model(x, torch.tensor([5, 6]))
+    (volume,) = seen
+    s = r // 2
+    assert volume.shape == (2, 8, s, s, s)
+    assert model.config.level_sizes(r) == [s, -(-s // 2), -(-s // 4)]
+    i, j, k = torch.as_tensor(grid.lattice_index // 2).T
+    odd = torch.as_tensor(grid.lattice_index[:, 0] % 2 == 1)
+    assert torch.equal(volume[:, :4, i[~odd], j[~odd], k[~odd]], x[:, ~odd].transpose(1, 2))
+    assert torch.equal(volume[:, 4:, i[odd], j[odd], k[odd]], x[:, odd].transpose(1, 2))
+    assert eps.shape == x.shape and torch.isfinite(eps).all()
+
+
+class StackedCoordinates(LatticeCoordinates):
+    """Channels 0..3 of cell (a, b, c) hold (a, b, c, 0), channels 4..7 the same plus 100."""
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        cells = super().forward(h)
+        return torch.cat([cells, cells + 100], dim=1)
+
+
+def test_bcc_unet_reads_each_vertex_output_from_its_own_cell_and_sublattice():
+    grid = bcc_grid(10)
+    model = tiny(UNet3DBCC, grid)
+    model.out = StackedCoordinates()
+    with torch.no_grad():
+        eps = model(torch.randn(2, grid.num_verts, 4), torch.tensor([5, 6]))
+    odd = torch.as_tensor(grid.lattice_index[:, 0] % 2 == 1)
+    cells = torch.as_tensor(grid.lattice_index // 2, dtype=torch.float32)
+    assert torch.equal(eps[0, :, :3], cells + 100 * odd[:, None])
+    assert torch.equal(eps[0, :, 3], 100.0 * odd)
+
+
 @pytest.mark.parametrize("cls", DENOISERS)
 def test_rejects_values_of_another_grid_or_badly_shaped_timesteps(cls):
     grid = bcc_grid(8)
@@ -179,15 +221,17 @@ def test_gnn_sees_exactly_as_many_hops_as_it_has_blocks(v):
     assert (change[~within] == 0).all()
 
 
-def test_unet_change_is_strongest_near_the_vertex():
+# four of the network's own cells away: a BCC U-Net cell is two lattice steps wide
+@pytest.mark.parametrize(("cls", "r", "far"), [(UNet3D, 16, 4), (UNet3DBCC, 24, 8)])
+def test_unet_change_is_strongest_near_the_vertex(cls, r, far):
     # GroupNorm statistics and attention spread a little of any change everywhere; the
     # convolutions must still carry most of it to the lattice neighbourhood
-    grid = bcc_grid(16)
+    grid = bcc_grid(r)
     v = central_vertex(grid)
-    change = vertex_change(tiny(UNet3D, grid), grid, v)
+    change = vertex_change(tiny(cls, grid), grid, v)
     steps = np.abs(grid.lattice_index - grid.lattice_index[v]).max(1)
     neighbours = hops_from(grid, v) == 1
-    assert change[neighbours].mean() > 3 * change[steps >= 4].mean()
+    assert change[neighbours].mean() > 3 * change[steps >= far].mean()
 
 
 def reference_attention(module: SelfAttention, h: torch.Tensor) -> torch.Tensor:
@@ -260,15 +304,16 @@ def test_factory_follows_the_contract(cls):
         factory(grid, other())
 
 
-def test_the_unet_computes_the_same_in_either_lattice_layout():
+@pytest.mark.parametrize("cls", UNETS)
+def test_the_unet_computes_the_same_in_either_lattice_layout(cls):
     grid = bcc_grid(8)
-    model = tiny(UNet3D, grid).double()
+    model = tiny(cls, grid).double()
     x = torch.randn(2, grid.num_verts, 4, dtype=torch.float64)
     t = torch.tensor([5, 900])
     outputs = {}
     for layout in (frozenset({"cpu"}), frozenset()):
         model.channels_last = layout
-        lattice = model._lattice_input(x)
+        lattice = model._layout(model._volume(x))
         assert lattice.is_contiguous(memory_format=torch.channels_last_3d) == bool(layout)
         assert lattice.is_contiguous() != bool(layout)
         with torch.no_grad():
@@ -280,7 +325,7 @@ def test_the_unet_computes_the_same_in_either_lattice_layout():
     # weights made channels-last take the lattice channels-last on any device (sampling on
     # CUDA makes them so), with the same result
     model.to(memory_format=torch.channels_last_3d)
-    lattice = model._lattice_input(x)
+    lattice = model._layout(model._volume(x))
     assert lattice.is_contiguous(memory_format=torch.channels_last_3d)
     assert not lattice.is_contiguous()
     with torch.no_grad():
@@ -310,7 +355,7 @@ def test_checkpoints_hold_weights_only(cls):
     assert len(list(model.buffers())) > 0
 
 
-@pytest.mark.parametrize(("module", "cls"), [(unet3d, UNet3D), (gnn, GNN)])
+@pytest.mark.parametrize(("module", "cls"), [(unet3d, UNet3D), (unet3d_bcc, UNet3DBCC), (gnn, GNN)])
 def test_hook_registers_a_factory_that_builds_the_class(module, cls):
     calls = []
     module.md_register_denoisers(
