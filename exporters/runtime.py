@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from md_exporters.model_json import ExportedGrid, ModelFileError, ModelJson, read_model_json
+from md_exporters.providers import PROVIDERS, check_provider, choose, provider_config
 from mdcore import registry as mdcore_registry
 from mdcore.diffusion.config import MAX_SEED, SampleConfig
 from mdcore.diffusion.pipeline import Pipeline, Sample
@@ -153,21 +154,37 @@ class OnnxModel:
     grid: TetGrid
     schedule: NoiseSchedule
     registry: Any = field(repr=False)
+    #: the execution provider the session runs on (:data:`md_exporters.providers.PROVIDERS`)
+    provider: str = "cpu"
 
     @classmethod
-    def load(cls, path: str | Path, *, threads: int | None = None) -> OnnxModel:
+    def load(
+        cls, path: str | Path, *, threads: int | None = None, provider: str = "auto"
+    ) -> OnnxModel:
         """The export ``path`` with its model.json, checked (:func:`read_model_json`,
         :func:`check_graph`) before the grid is built.
 
-        :raises ModelFileError: naming the file and the fix."""
+        :param provider: ``auto`` (the fastest installed provider that computes what the CPU
+            provider computes, :func:`md_exporters.providers.choose`), or one by name.
+        :raises ModelFileError: naming the file and the fix.
+        :raises ProviderError: an unknown or missing provider, naming how to install it."""
         path = Path(path)
+        check_provider(provider)
         meta = read_model_json(path)
         registry = mdcore_registry.default()  # the built-ins register without torch
         factory, num_verts = _grid_factory(registry, meta.grid, path.with_suffix(".json"))
-        session = _session(path, threads)
+        session = _session(path, threads, "cpu")
         check_graph(session, path, meta.grid, num_verts)
+        if provider == "auto":
+
+            def make_session(name: str) -> Any:
+                return session if name == "cpu" else _session(path, threads, name)
+
+            provider = choose(path, meta.sha256, threads, make_session, num_verts)
+        if provider != "cpu":
+            session = _session(path, threads, provider)
         grid = factory(resolution=meta.grid.resolution)
-        return cls(path, session, meta, grid, meta.schedule, registry)
+        return cls(path, session, meta, grid, meta.schedule, registry, provider)
 
     def __call__(self, x: np.ndarray, t: np.ndarray) -> np.ndarray:
         """The denoiser: x [B, V, 4] float32, t [B] int64 -> eps [B, V, 4] float32.
@@ -233,7 +250,7 @@ def _grid_factory(registry: Any, grid: ExportedGrid, meta_path: Path) -> tuple[A
         raise ModelFileError(f"{meta_path}: grid: {exc}") from None
 
 
-def _session(path: Path, threads: int | None) -> Any:
+def _session(path: Path, threads: int | None, provider: str) -> Any:
     import onnxruntime as ort
 
     options = ort.SessionOptions()
@@ -244,11 +261,12 @@ def _session(path: Path, threads: int | None) -> Any:
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         return ort.InferenceSession(
-            str(path), sess_options=options, providers=["CPUExecutionProvider"]
+            str(path), sess_options=options, providers=[provider_config(provider, threads)]
         )
     except onnxruntime_errors() as exc:
+        on = "" if provider == "cpu" else f" with the {provider} provider"
         raise ModelFileError(
-            f"{path}: onnxruntime cannot load it ({' '.join(str(exc).split())[:200]}); "
+            f"{path}: onnxruntime cannot load it{on} ({' '.join(str(exc).split())[:200]}); "
             "re-export it with md export"
         ) from None
 
@@ -347,6 +365,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="onnxruntime threads (default: its own choice)",
     )
     parser.add_argument(
+        "--provider",
+        default="auto",
+        choices=("auto", *PROVIDERS),
+        help="onnxruntime execution provider (default: auto, the fastest installed one that "
+        "computes what the CPU provider computes; docs/deploy.md)",
+    )
+    parser.add_argument(
         "--refine",
         action=argparse.BooleanOptionalAction,
         default=defaults.refine,
@@ -379,7 +404,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             refine=args.refine,
             cleanup=defaults.cleanup if not args.raw else None,
         )
-        pipeline = OnnxModel.load(args.model, threads=args.threads).pipeline(config)
+        model = OnnxModel.load(args.model, threads=args.threads, provider=args.provider)
+        pipeline = model.pipeline(config)
         with tqdm(total=pipeline.total_steps(args.n), desc="sample", unit="step") as bar:
             # each mesh written as its batch finishes: nothing held grows with --n
             samples = pipeline.generate(range(args.seed, args.seed + args.n), on_step=bar.update)

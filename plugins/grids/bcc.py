@@ -13,12 +13,12 @@ Grids are memoised in-process and cached on disk (safetensors) for large R.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
 from mdcore.atomic import atomic_write
+from mdcore.cache import cache_dir
 from mdcore.errors import MdError
 from mdcore.geometry.tetgrid import TET_EDGE_PAIRS, TetGrid
 from mdcore.hookspecs import hookimpl
@@ -83,7 +83,7 @@ def bcc_grid(resolution: int | str = "default") -> TetGrid:
     """The BCC grid of resolution R (an even integer >= 4, or a key of :data:`PRESETS`).
 
     Built once per process; grids with ``R >= DISK_CACHE_MIN_RESOLUTION`` are also cached in
-    :func:`cache_dir`.
+    :func:`mdcore.cache.cache_dir`.
     """
     r = resolve_resolution(resolution)
     grid = _memo.get(r)
@@ -190,15 +190,6 @@ def build(r: int) -> TetGrid:
 
 
 # disk cache -----------------------------------------------------------------------------
-
-
-def cache_dir() -> Path:
-    """The grid cache folder: ``$MD_CACHE_DIR``, else ``$XDG_CACHE_HOME/meshdiffusion``,
-    else ``~/.cache/meshdiffusion``."""
-    if os.environ.get("MD_CACHE_DIR"):
-        return Path(os.environ["MD_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "meshdiffusion"
 
 
 def cache_path(r: int) -> Path:

@@ -10,6 +10,7 @@ import torch
 
 import mdcore
 from md_plugins.grids import bcc
+from mdcore.cache import cache_dir
 from mdcore.errors import MdError
 from mdcore.geometry.tetgrid import TET_EDGE_PAIRS
 
@@ -179,10 +180,10 @@ def test_corrupt_cache_is_rebuilt():
 def test_cache_dir_fallbacks(monkeypatch, tmp_path):
     monkeypatch.delenv("MD_CACHE_DIR")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-    assert bcc.cache_dir() == tmp_path / "xdg" / "meshdiffusion"
+    assert cache_dir() == tmp_path / "xdg" / "meshdiffusion"
     monkeypatch.delenv("XDG_CACHE_HOME")
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
-    assert bcc.cache_dir() == tmp_path / "home" / ".cache" / "meshdiffusion"
+    assert cache_dir() == tmp_path / "home" / ".cache" / "meshdiffusion"
 
 
 def test_a_deep_copy_shares_the_grid_and_its_device_tables():
