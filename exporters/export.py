@@ -155,23 +155,29 @@ def _example(batch: int, num_verts: int, seed: int) -> tuple[torch.Tensor, torch
 
 
 def _upsample_by_copies(input, output_size=None, scale_factors=None):
-    """aten.upsample_nearest*d.vec as Unsqueeze-Expand-Reshape (each cell copied into an
-    s x s x s block) instead of ONNX Resize: onnxruntime's CPU Resize took 5% of the small
-    U-Net's time at R=32, about 3x what the copies take. Non-integer factors keep Resize."""
+    """aten.upsample_nearest*d.vec as copies instead of ONNX Resize: onnxruntime's CPU Resize
+    took 5% of the small U-Net's time at R=32, about 3x what the copies take. One axis at a
+    time, [B, C, D, H, W] -> [B, C, D, 1, H, W] -> [B, C, D, s, H, W] -> [B, C, sD, H, W]: the
+    Expands stay 6-D (OpenVINO computed the 8-D Expand of all three axes at once as NaN in
+    the U-Net's graph). Non-integer factors keep Resize."""
     from onnxscript import opset18 as op
     from onnxscript.function_libs.torch_lib.ops.nn import aten_upsample_nearestnd_vec
 
     if scale_factors is None or any(float(f) != int(f) or f < 1 for f in scale_factors):
         return aten_upsample_nearestnd_vec(input, output_size, scale_factors)
-    factors = [int(f) for f in scale_factors]
-    # [B, C, D, H, W] -> [B, C, D, 1, H, 1, W, 1] -> [B, C, D, s, H, s, W, s] -> [B, C, sD, sH, sW]
-    axes = [3 + 2 * i for i in range(len(factors))]
-    blocks = [1, 1, *(v for f in factors for v in (1, f))]
-    copies = op.Expand(
-        op.Unsqueeze(input, op.Constant(value_ints=axes)), op.Constant(value_ints=blocks)
-    )
-    size = op.Mul(op.Shape(input, start=2), op.Constant(value_ints=factors))
-    return op.Reshape(copies, op.Concat(op.Shape(input, start=0, end=2), size, axis=0))
+    h = input
+    for i, factor in enumerate(int(f) for f in scale_factors):
+        axis = 2 + i
+        block = [1] * (axis + 1) + [factor] + [1] * (len(scale_factors) - 1 - i)
+        copies = op.Expand(
+            op.Unsqueeze(h, op.Constant(value_ints=[axis + 1])), op.Constant(value_ints=block)
+        )
+        grown = op.Mul(op.Shape(h, start=axis, end=axis + 1), op.Constant(value_ints=[factor]))
+        h = op.Reshape(
+            copies,
+            op.Concat(op.Shape(h, start=0, end=axis), grown, op.Shape(h, start=axis + 1), axis=0),
+        )
+    return h
 
 
 @contextlib.contextmanager

@@ -120,13 +120,20 @@ def run_trials(names: list[str], make_session: Any, num_verts: int) -> list[Tria
     reference = None
     trials = []
     for name in names:
-        session = make_session(name)
-        eps = session.run(["eps"], feeds)[0]  # the warm-up: some providers compile here
-        times = []
-        for _ in range(TRIAL_CALLS):
-            began = time.perf_counter()
-            session.run(["eps"], feeds)
-            times.append((time.perf_counter() - began) * 1e3)
+        try:
+            session = make_session(name)
+            eps = session.run(["eps"], feeds)[0]  # the warm-up: some providers compile here
+            times = []
+            for _ in range(TRIAL_CALLS):
+                began = time.perf_counter()
+                session.run(["eps"], feeds)
+                times.append((time.perf_counter() - began) * 1e3)
+        except Exception:
+            if name == "cpu":
+                raise  # the reference: its errors are the runtime's to report
+            # a provider that cannot load or run the graph is one auto does not choose
+            trials.append(Trial(name, float("inf"), float("inf")))
+            continue
         if reference is None:
             reference = eps
         trials.append(Trial(name, _relative_error(eps, reference), sorted(times)[len(times) // 2]))

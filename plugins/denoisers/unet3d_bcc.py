@@ -22,8 +22,15 @@ NAME = "unet3d-bcc"
 
 @dataclasses.dataclass(frozen=True)
 class UNet3DBCCConfig(UNet3DConfig):
-    """:class:`UNet3DConfig`'s fields and presets; ``attn_resolutions`` name sublattice
-    sizes (at R=32 the levels are 16, 8, 4, 2)."""
+    """:class:`UNet3DConfig`'s fields and presets, and ``compact-wide``; ``attn_resolutions``
+    name sublattice sizes (at R=32 the levels are 16, 8, 4, 2)."""
+
+    PRESETS = {
+        **UNet3DConfig.PRESETS,
+        # what unet3d's compact costs a training step at R=24 on a CPU (docs/training.md):
+        # the same width holds an eighth of the cells, so an eighth of the features a vertex
+        "compact-wide": dict(width=48, channel_mult=(1, 2, 2, 2), num_res_blocks=2),
+    }
 
     def level_sizes(self, resolution: int) -> list[int]:
         """The sublattice size of each level at grid size ``resolution``, finest first: R / 2

@@ -119,6 +119,10 @@ class Upsample(nn.Module):
     def forward(self, h: torch.Tensor, size: torch.Size) -> torch.Tensor:
         """:param h: [B, C, D, D, D]. :param size: the finer level's (D', D', D'), 2D or
         2D - 1 (a stride-2 convolution rounds odd sizes up). :returns: [B, C, D', D', D']."""
+        if tuple(size) == tuple(2 * n for n in h.shape[2:]):
+            # a factor, not a size, where it is one: md export turns it into copies
+            # (exporters/export.py), which onnxruntime runs faster than a Resize
+            return self.conv(F.interpolate(h, scale_factor=2.0, mode="nearest"))
         return self.conv(F.interpolate(h, size=tuple(size), mode="nearest"))
 
 

@@ -146,3 +146,15 @@ def test_md_export_of_a_folder_that_is_no_run(tiny_dataset, tmp_path):
     (line,) = result.stderr.strip().splitlines()
     assert line.startswith(f"Error: {tiny_dataset / 'config.json'} is missing")
     assert "is not a training run folder" in line
+
+
+@pytest.mark.parametrize("tiny_run", ["unet3d", "unet3d-bcc"], indirect=True)
+def test_upsampling_by_two_is_exported_as_copies_of_at_most_six_dimensions(exported):
+    # onnxruntime's CPU Resize is slower than copies; OpenVINO computed an 8-D Expand as NaN
+    model = onnx.shape_inference.infer_shapes(onnx.load(str(exported.onnx)))
+    ranks = {v.name: len(v.type.tensor_type.shape.dim) for v in model.graph.value_info}
+    ops = [node.op_type for node in model.graph.node]
+    expands = [node.output[0] for node in model.graph.node if node.op_type == "Expand"]
+    assert "Resize" not in ops
+    # one upsampling at R=8 (levels 8, 4; the BCC U-Net's 4, 2): three axes, an Expand each
+    assert len(expands) >= 3 and max(ranks[name] for name in expands) <= 6

@@ -137,3 +137,17 @@ def test_an_unknown_or_missing_provider_is_one_line_naming_the_fix(exported, mon
         OnnxModel.load(exported.onnx, provider="cuda")
     with pytest.raises(ProviderError, match="not installed: pip uninstall -y onnxruntime && pip"):
         OnnxModel.load(exported.onnx, provider="openvino")
+
+
+def test_a_provider_that_cannot_run_the_graph_is_not_chosen(exported, fake_openvino, monkeypatch):
+    real = runtime._session
+
+    def failing(path, threads, provider):
+        if provider == "openvino":
+            raise RuntimeError("cannot compile the graph")
+        return real(path, threads, provider)
+
+    monkeypatch.setattr(runtime, "_session", failing)
+    assert OnnxModel.load(exported.onnx).provider == "cpu"
+    (trials,) = json.loads(providers.cache_path().read_text()).values()
+    assert trials[1] == {"provider": "openvino", "max_rel_error": float("inf"), "ms": float("inf")}

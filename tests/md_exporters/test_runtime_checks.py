@@ -137,16 +137,22 @@ def run_main(*args: str) -> tuple[int, list[str]]:
 # load --------------------------------------------------------------------------------------
 
 
-def test_files_md_export_writes_load_strictly(exported):
-    """The bundled model (exported before fields_sha256) and a fresh export both load; the
-    fresh one's fields_sha256 covers the fields the runtime uses."""
+def test_files_md_export_writes_load_strictly(exported, tmp_path):
+    """The bundled model, a fresh export and one without fields_sha256 (as md export wrote
+    before it existed) all load; fields_sha256 covers the fields the runtime uses."""
     bundled = OnnxModel.load(bundled_onnx(), threads=1)
-    assert bundled.meta.fields_sha256 is None
     assert (bundled.meta.grid.key, bundled.grid.num_verts) == ("bcc-24", 3454)
+    bundled_meta = json.loads(bundled_onnx().with_suffix(".json").read_text())
+    assert bundled.meta.fields_sha256 == fields_sha256(bundled_meta)
     meta = exported.meta
     assert ModelJson.from_dict(meta).fields_sha256 == meta["fields_sha256"] == fields_sha256(meta)
     model = OnnxModel.load(exported.onnx, threads=1)
     assert model.meta.deform_scale == meta["deform_scale"] and model.meta.step == meta["step"]
+    older = tmp_path / "model.onnx"
+    shutil.copy(exported.onnx, older)
+    shutil.copy(exported.onnx.with_suffix(".json"), older.with_suffix(".json"))
+    edit_json(older)
+    assert OnnxModel.load(older, threads=1).meta.fields_sha256 is None
 
 
 def test_an_onnx_of_another_grid_is_refused_at_load_naming_both_files_and_counts(tmp_path):
