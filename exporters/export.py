@@ -17,10 +17,10 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from md_exporters.model_json import FORMAT_VERSION, fields_sha256
+from md_exporters.providers import max_relative_error
 from md_exporters.runtime import onnxruntime_errors
 from mdcore import __version__
 from mdcore.atomic import atomic_write, atomic_write_text
@@ -232,8 +232,7 @@ def check_parity(
             with torch.no_grad():
                 expected = reference(x, t).numpy()
             got = session.run(["eps"], {"x": x.numpy(), "t": t.numpy()})[0]
-            scale = max(float(np.abs(expected).max()), 1e-12)
-            figures.append(Parity(batch, float(np.abs(got - expected).max()) / scale))
+            figures.append(Parity(batch, max_relative_error(got, expected)))
     except onnxruntime_errors() as exc:
         raise ExportError(
             f"onnxruntime (CPU) cannot run the {dtype} export: {one_line(exc, 300)}; "

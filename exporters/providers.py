@@ -88,9 +88,9 @@ def provider_config(name: str, threads: int | None) -> tuple[str, dict[str, str]
     return PROVIDERS[name], {}
 
 
-def choose(path: Path, sha256: str, threads: int | None, make_session: Any, num_verts: int) -> str:
-    """``auto``'s provider for the model at ``path``: ``cpu`` when nothing else is installed,
-    else the fastest correct :class:`Trial`, from the cache or tried now.
+def choose(sha256: str, threads: int | None, make_session: Any, num_verts: int) -> str:
+    """``auto``'s provider for the model file of ``sha256``: ``cpu`` when nothing else is
+    installed, else the fastest correct :class:`Trial`, from the cache or tried now.
 
     :param make_session: ``(provider name) -> session``, the runtime's own session factory.
     :param num_verts: V of the model's grid, for the trial's input x [1, V, 4].
@@ -136,15 +136,18 @@ def run_trials(names: list[str], make_session: Any, num_verts: int) -> list[Tria
             continue
         if reference is None:
             reference = eps
-        trials.append(Trial(name, _relative_error(eps, reference), sorted(times)[len(times) // 2]))
+        ms = sorted(times)[len(times) // 2]
+        trials.append(Trial(name, max_relative_error(eps, reference), ms))
     return trials
 
 
-def _relative_error(eps: np.ndarray, reference: np.ndarray) -> float:
-    if eps.shape != reference.shape or not np.isfinite(eps).all():
+def max_relative_error(got: np.ndarray, expected: np.ndarray) -> float:
+    """``max|got - expected| / max|expected|``; ``inf`` for another shape or a value that is
+    NaN or infinite (md export's parity figure and a provider trial's)."""
+    if got.shape != expected.shape or not np.isfinite(got).all():
         return float("inf")
-    scale = max(float(np.abs(reference).max()), 1e-12)
-    return float(np.abs(eps - reference).max()) / scale
+    scale = max(float(np.abs(expected).max()), 1e-12)
+    return float(np.abs(got - expected).max()) / scale
 
 
 def _cached_trials(entries: Any) -> list[Trial]:

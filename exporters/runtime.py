@@ -173,18 +173,20 @@ class OnnxModel:
         meta = read_model_json(path)
         registry = mdcore_registry.default()  # the built-ins register without torch
         factory, num_verts = _grid_factory(registry, meta.grid, path.with_suffix(".json"))
-        session = _session(path, threads, "cpu")
-        check_graph(session, path, meta.grid, num_verts)
+        # one session per provider, kept: a trial's is the model's (OpenVINO compiles the
+        # graph for seconds when a session is made)
+        sessions = {"cpu": _session(path, threads, "cpu")}
+        check_graph(sessions["cpu"], path, meta.grid, num_verts)
+
+        def make_session(name: str) -> Any:
+            if name not in sessions:
+                sessions[name] = _session(path, threads, name)
+            return sessions[name]
+
         if provider == "auto":
-
-            def make_session(name: str) -> Any:
-                return session if name == "cpu" else _session(path, threads, name)
-
-            provider = choose(path, meta.sha256, threads, make_session, num_verts)
-        if provider != "cpu":
-            session = _session(path, threads, provider)
+            provider = choose(meta.sha256, threads, make_session, num_verts)
         grid = factory(resolution=meta.grid.resolution)
-        return cls(path, session, meta, grid, meta.schedule, registry, provider)
+        return cls(path, make_session(provider), meta, grid, meta.schedule, registry, provider)
 
     def __call__(self, x: np.ndarray, t: np.ndarray) -> np.ndarray:
         """The denoiser: x [B, V, 4] float32, t [B] int64 -> eps [B, V, 4] float32.

@@ -76,8 +76,9 @@ def time_generation(label: str, pipeline, n: int) -> Measured:
                 save_mesh(mesh, Path(folder) / f"sample_{i:04d}.obj")
         done = time.perf_counter()
     config = pipeline.config
-    row = Measured({"path": label, "n": str(n), "sampler": config.sampler})
-    row.labels["steps"] = str(config.steps)
+    row = Measured(
+        {"path": label, "n": str(n), "sampler": config.sampler, "steps": str(config.steps)}
+    )
     row.values["sample s"] = sampled - began
     row.values["extract s"] = extracted - sampled
     row.values["write s"] = done - extracted

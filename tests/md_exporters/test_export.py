@@ -158,3 +158,14 @@ def test_upsampling_by_two_is_exported_as_copies_of_at_most_six_dimensions(expor
     assert "Resize" not in ops
     # one upsampling at R=8 (levels 8, 4; the BCC U-Net's 4, 2): three axes, an Expand each
     assert len(expands) >= 3 and max(ranks[name] for name in expands) <= 6
+
+
+def test_a_parity_figure_of_an_output_with_nan_is_infinite():
+    from md_exporters.providers import max_relative_error
+
+    expected = np.array([[1.0, -2.0], [0.5, 4.0]])
+    assert max_relative_error(expected + 0.04, expected) == pytest.approx(0.01)
+    got = expected.copy()
+    got[0, 0] = np.nan
+    assert max_relative_error(got, expected) == float("inf")  # refused, not 'nan > 1e-4'
+    assert max_relative_error(expected[:1], expected) == float("inf")

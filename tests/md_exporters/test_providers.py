@@ -80,8 +80,9 @@ def test_with_only_the_cpu_provider_auto_is_cpu_and_tries_nothing(exported, monk
 def test_auto_takes_a_faster_provider_that_computes_the_same(exported, fake_openvino):
     model = OnnxModel.load(exported.onnx)
     assert model.provider == "openvino"
-    trial, chosen = fake_openvino["openvino"]  # the trial's session, then the model's
-    assert model.session is chosen and trial.calls == 1 + providers.TRIAL_CALLS
+    (trial,) = fake_openvino["openvino"]  # the trial's session is the model's: one compile
+    assert model.session is trial and trial.calls == 1 + providers.TRIAL_CALLS
+    assert fake_openvino["cpu"] == 1
     x = np.random.default_rng(1).standard_normal((2, model.grid.num_verts, 4)).astype("f4")
     t = np.array([3, 700])
     reference = OnnxModel.load(exported.onnx, provider="cpu")
@@ -107,6 +108,7 @@ def test_trials_run_once_per_model_file(exported, fake_openvino, monkeypatch):
     OnnxModel.load(exported.onnx)
     monkeypatch.setattr(providers, "run_trials", lambda *args: pytest.fail("tried again"))
     assert OnnxModel.load(exported.onnx).provider == "openvino"
+    assert fake_openvino["openvino"][-1].calls == 0  # chosen from the cache, not called
     # another model file (its sha256) is tried afresh
     kept = json.loads(providers.cache_path().read_text())
     providers.cache_path().write_text(json.dumps({"other" + k: v for k, v in kept.items()}))
@@ -122,7 +124,8 @@ def test_a_damaged_cache_means_the_trials_run_again(exported, fake_openvino, cac
     key = f"{exported.meta['sha256']} onnxruntime {onnxruntime.__version__} threads default"
     providers.cache_path().write_text(cache.replace("KEY", key))
     assert OnnxModel.load(exported.onnx).provider == "openvino"
-    assert len(fake_openvino["openvino"]) == 2
+    (session,) = fake_openvino["openvino"]
+    assert session.calls == 1 + providers.TRIAL_CALLS  # tried, not read from the cache
 
 
 def test_a_trial_is_correct_within_the_parity_bound():
