@@ -119,9 +119,9 @@ SAMPLING = SampleConfig()
 
 
 def sampling_options(refine_what: str = "the offsets", defaults: SampleConfig = SAMPLING):
-    """``--sampler --steps --eta --batch --refine/--no-refine --cleanup/--raw --smooth``, with
-    ``defaults`` (:class:`SampleConfig`'s own unless a verb has a preset); the verb receives
-    them under those names, for :func:`sample_config`."""
+    """``--sampler --steps --eta --batch --refine/--no-refine --cleanup/--raw --smooth
+    --guidance``, with ``defaults`` (:class:`SampleConfig`'s own unless a verb has a preset);
+    the verb receives them under those names, for :func:`sample_config`."""
     options = [
         component_option("sampler", default=defaults.sampler),
         click.option(
@@ -152,6 +152,14 @@ def sampling_options(refine_what: str = "the offsets", defaults: SampleConfig = 
             help="Remove small parts (and smooth, as --smooth says); --raw: the mesh as extracted.",
         ),
         smooth_option(defaults.cleanup.smoother if defaults.cleanup else "none"),
+        click.option(
+            "--guidance",
+            default=defaults.guidance,
+            show_default=True,
+            type=click.FloatRange(0),
+            help="Classifier-free guidance of --family: 0 the unconditional model, 1 the "
+            "family's, more pushes further toward it (twice the network work a step).",
+        ),
     ]
 
     def decorate(command):
@@ -184,6 +192,7 @@ def sample_config(
     refine: bool,
     cleanup: bool,
     smooth: str,
+    guidance: float,
 ) -> SampleConfig:
     """The SampleConfig of :func:`sampling_options`' values."""
     return SampleConfig(
@@ -193,7 +202,22 @@ def sample_config(
         refine=refine,
         cleanup=CLEANUPS[smooth] if cleanup else None,
         batch=batch,
+        guidance=guidance,
     )
+
+
+#: ``--family NAME``: what a verb generates from a model of several families
+family_option = click.option(
+    "--family",
+    help="Generate this family of a model trained on several (md train DATA...; md plugins "
+    "and the run's config.json list them). [default: none: the unconditional model]",
+)
+
+
+def family_fields(family: str | None, config: SampleConfig) -> dict[str, object]:
+    """What a sample of ``family`` records of it (samples.jsonl, the grid record): nothing
+    for no family, so an unconditional model's files are what they were before families."""
+    return {} if family is None else {"family": family, "guidance": config.guidance}
 
 
 ema_option = click.option(

@@ -76,7 +76,10 @@ def md_register_denoisers(register: Register) -> None:
     A factory is called as ``factory(grid, config)`` and returns an ``nn.Module`` with
     ``forward(x [B,V,4], t [B]) -> eps [B,V,4]``; it carries ``config_class``, the
     :class:`mdcore.diffusion.denoiser.DenoiserConfig` with its presets
-    (:class:`mdcore.protocols.DenoiserFactory`, :class:`mdcore.protocols.Denoiser`).
+    (:class:`mdcore.protocols.DenoiserFactory`, :class:`mdcore.protocols.Denoiser`). A network
+    that can train on several families takes ``forward(x, t, label=None)``, ``label`` [B] int64
+    in [0, config.num_classes] (``num_classes``: no family), when its config's ``num_classes``
+    is more than 0.
 
     :param register: call ``register(name, factory, *, description="")`` once per denoiser.
     """

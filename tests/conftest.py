@@ -115,3 +115,12 @@ def tiny_unet_run(tiny_dataset, tmp_path_factory):
     from tests.runs import train_tiny
 
     return train_tiny(tiny_dataset, tmp_path_factory.mktemp("tiny-unet"), denoiser="unet3d")
+
+
+@pytest.fixture(scope="session")
+def tiny_family_run(tmp_path_factory):
+    """A tiny U-Net run of two families, ``ball`` and ``blob`` (see tests/runs.py)."""
+    from tests.runs import family_datasets, train_tiny
+
+    folders = family_datasets(tmp_path_factory.mktemp("family-data"))
+    return train_tiny(folders, tmp_path_factory.mktemp("family-run"), denoiser="unet3d")

@@ -36,14 +36,28 @@ def synthetic_dataset(folder: Path, *, resolution: int = 8, n: int = 4, seed: in
     return folder
 
 
-def train_tiny(data: Path, run: Path, *, denoiser: str = "unet3d", steps: int = 8) -> Path:
-    """A few steps of the ``tiny`` preset: weights that are not the zero-initialised ones."""
+def family_datasets(folder: Path, *, resolution: int = 8, n: int = 4) -> list[Path]:
+    """Two families of ``n`` synthetic records each, in the folders ``ball`` and ``blob``
+    (balls of other random centres and radii), as md train takes several families."""
+    return [
+        synthetic_dataset(folder / name, resolution=resolution, n=n, seed=seed)
+        for seed, name in enumerate(("ball", "blob"))
+    ]
+
+
+def train_tiny(
+    data: Path | list[Path], run: Path, *, denoiser: str = "unet3d", steps: int = 8
+) -> Path:
+    """A few steps of the ``tiny`` preset: weights that are not the zero-initialised ones;
+    a list of folders trains a model of those families."""
     from mdcore.train.data import GridDataset
     from mdcore.train.run_folder import read_config
     from mdcore.train.session import train
 
     options = {"steps": steps, "batch": 2, "checkpoint_every": steps, "lr": 1e-3}
-    train(GridDataset.load(data), run, denoiser=denoiser, preset="tiny", options=options)
+    folders = data if isinstance(data, list) else [data]
+    dataset = GridDataset.load_families(folders)
+    train(dataset, run, denoiser=denoiser, preset="tiny", options=options)
     assert read_config(run).step == steps
     return run
 

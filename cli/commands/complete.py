@@ -11,6 +11,7 @@ from md_cli.options import (
     SEED,
     check_out_folder,
     component_option,
+    family_option,
     generating_options,
     out_folder_option,
     sample_config,
@@ -59,6 +60,7 @@ RERUN = "the same command with --overwrite starts again"
 @click.option("--n", "count", default=4, show_default=True, type=click.IntRange(1))
 @click.option("--seed", default=0, show_default=True, type=SEED)
 @sampling_options("the unknown offsets", COMPLETION)
+@family_option
 @click.option(
     "--free-last",
     default=0,
@@ -84,7 +86,7 @@ RERUN = "the same command with --overwrite starts again"
 @generating_options
 def command(
     run, out, mesh_file, view_index, size, depth, camera, count, seed, free_last, fit_preset,
-    eval_points, renderer, device, precision, fmt, ema, overwrite, **sampling
+    eval_points, renderer, device, precision, fmt, ema, overwrite, family, **sampling
 ) -> None:  # fmt: skip
     """Complete N shapes from one view with a trained RUN (a folder md train wrote, or an
     export; without RUN, the bundled chair model).
@@ -93,7 +95,8 @@ def command(
     (--depth IMAGE --camera CAMERA.json). md fits a grid to that view alone, holds the grid
     vertices the view determines (the seen surface and the free space in front of it) at the
     fit's values, and generates the rest (occluded or outside the image) with the sampler,
-    completion i from seed SEED + i.
+    completion i from seed SEED + i. A RUN of several families completes the view as the
+    --family given.
 
     Writes OUT/complete_XXXX.<format> and .safetensors (the completions), OUT/one_view.*
     (the one-view fit), OUT/known.npy (the held vertices), OUT/complete.png (the input view,
@@ -129,6 +132,7 @@ def command(
     config = sample_config(**sampling)
     check_free_last(free_last, config.steps)  # before the run loads
     pipeline = open_pipeline(run, config, device=device, precision=precision, ema=ema)
+    pipeline.check_family(family)
     with hold(out, "md complete"):
         check_out_folder(out, LOG, overwrite)  # again: another md may have written since
         backend = components.renderer(renderer, device)
@@ -170,6 +174,7 @@ def command(
                 fit_about={"fit_preset": fit_preset},
                 source=source,
                 eval_points=eval_points,
+                family=family,
                 on_step=bar.update,
             )
         write_png(out / "complete.png", completion_sheet(view, done.meshes, backend))

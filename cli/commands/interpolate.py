@@ -10,6 +10,8 @@ from md_cli.options import (
     SEED,
     ManyValues,
     check_out_folder,
+    family_fields,
+    family_option,
     generating_options,
     out_folder_option,
     sample_config,
@@ -35,8 +37,11 @@ STRIP_TILE = 160
 )
 @click.option("--frames", default=8, show_default=True, type=int)
 @sampling_options()
+@family_option
 @generating_options
-def command(run, out, seeds, frames, device, precision, fmt, ema, overwrite, **sampling) -> None:
+def command(
+    run, out, seeds, frames, device, precision, fmt, ema, overwrite, family, **sampling
+) -> None:
     """Interpolate between the shapes of two seeds with a trained RUN (a folder md train
     wrote, or an export; without RUN, the bundled chair model): a deterministic sampler (the
     default, DDIM with eta 0) from the spherical interpolation (slerp) of the two seeds'
@@ -45,7 +50,7 @@ def command(run, out, seeds, frames, device, precision, fmt, ema, overwrite, **s
     The first and the last frame are md sample's shapes of the two seeds (md sample --seed
     S --n 1, same sampler and steps). Writes OUT/frame_XXXX.<format> and .safetensors,
     OUT/strip.png (every frame from one camera) and OUT/interpolate.jsonl (frame, weight,
-    faces, files, seconds).
+    faces, files, seconds). A RUN of several families interpolates within the --family given.
 
     \b
     Example:
@@ -65,17 +70,18 @@ def command(run, out, seeds, frames, device, precision, fmt, ema, overwrite, **s
     frame_weights(seeds, frames)  # before the run loads
     config = sample_config(**sampling)
     pipeline = open_pipeline(run, config, device=device, precision=precision, ema=ema)
-    pipeline.interpolate(seeds, frames)  # checks the sampler is deterministic, before any file
+    # checks the sampler is deterministic and the family, before any file
+    pipeline.interpolate(seeds, frames, family=family)
     with hold(out, "md interpolate"):
         check_out_folder(out, LOG, overwrite)  # again: another md may have written since
         written = SampleSet(
             out, LOG, grid=pipeline.grid, deform_scale=pipeline.deform_scale, fmt=fmt
         )
-        empty = _interpolate(written, pipeline, seeds, frames, device)
+        empty = _interpolate(written, pipeline, seeds, frames, family, device)
     click.echo(f"{frames} frames ({empty} empty) between seeds {seeds[0]} and {seeds[1]} -> {out}")
 
 
-def _interpolate(written, pipeline, seeds, frames: int, device) -> int:
+def _interpolate(written, pipeline, seeds, frames: int, family, device) -> int:
     """Write the frames as they come, then strip.png; on Ctrl-C, say how many are whole.
 
     :returns: how many frames came out empty."""
@@ -95,8 +101,9 @@ def _interpolate(written, pipeline, seeds, frames: int, device) -> int:
         tqdm(total=pipeline.total_steps(frames), desc="interpolate", unit="step") as bar,
     ):
         meshes = []
-        for frame in pipeline.interpolate(seeds, frames, on_step=bar.update):
+        for frame in pipeline.interpolate(seeds, frames, family=family, on_step=bar.update):
             settings = {"seeds": list(seeds), "weight": frame.weight, "steps": config.steps}
+            settings |= family_fields(family, config)
             line = {
                 "frame": frame.index,
                 "refine": config.refine,

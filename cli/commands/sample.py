@@ -11,6 +11,8 @@ from md_cli.options import (
     COMPILE_NOTE,
     SEED,
     check_out_folder,
+    family_fields,
+    family_option,
     generating_options,
     out_folder_option,
     sample_config,
@@ -29,6 +31,7 @@ PREVIEW_MESHES = 8
 @out_folder_option
 @click.option("--n", "count", default=16, show_default=True, type=click.IntRange(1))
 @sampling_options()
+@family_option
 @click.option("--seed", default=0, show_default=True, type=SEED)
 @generating_options
 @click.option(
@@ -56,6 +59,7 @@ def command(
     preview,
     compile_,
     overwrite,
+    family,
     **sampling,
 ) -> None:
     """Sample N shapes from a trained RUN (a folder md train wrote, or a model.onnx that md
@@ -73,6 +77,11 @@ def command(
     (docs/generation.md); --sampler ddim --steps 100 --refine --smooth laplacian runs the
     paper's.
 
+    A RUN trained on several families (md train DATA...) samples the --family given, with
+    classifier-free guidance --guidance (0: the unconditional model; 1: the family's; more:
+    further toward it, at twice the network work), or without --family its unconditional
+    model; samples.jsonl records the family and guidance.
+
     A RUN ending in .onnx is sampled by the torch-free runtime (numpy + onnxruntime on the
     CPU, the model.json beside it read for grid and schedule); with a deterministic sampler
     (the default, or ddim at eta 0) it gives the run's shapes. --precision, --no-ema and
@@ -87,6 +96,7 @@ def command(
       md sample runs/chairs --n 512 --batch 16 --device cuda --precision bf16 --compile -o s
       md sample runs/chairs --n 512 --batch 16 --device cuda --resume -o s
       md sample chairs.onnx --n 4 --steps 50 --out samples
+      md sample runs/furniture --family table --guidance 2 --n 8 --out tables
     """
     from tqdm import tqdm
 
@@ -101,14 +111,21 @@ def command(
     pipeline = open_pipeline(
         run, config, device=device, precision=precision, compile=compile_, ema=ema
     )  # a RUN that is not one fails before the bar
+    pipeline.check_family(family)
     config = pipeline.config
-    settings = {"sampler": config.sampler, "steps": config.steps}
+    settings = {"sampler": config.sampler, "steps": config.steps, **family_fields(family, config)}
     with hold(out, "md sample"):
         check_out_folder(out, LOG, overwrite or resume)  # again: another md may have written
         written = SampleSet(
             out, LOG, grid=pipeline.grid, deform_scale=pipeline.deform_scale, fmt=fmt, resume=resume
         )
-        seeds = _missing(out, written.earlier, seed, count, {**settings, "refine": config.refine})
+        seeds = _missing(
+            out,
+            written.earlier,
+            seed,
+            count,
+            {**settings, "refine": config.refine, "family": family},
+        )
         missing = count - sum(seed <= line["seed"] < seed + count for line in written.earlier)
         if compile_ and missing:
             click.echo(COMPILE_NOTE)
@@ -119,7 +136,7 @@ def command(
             ),
             tqdm(total=pipeline.total_steps(missing), desc="sample", unit="step") as bar,
         ):
-            for s in pipeline.generate(seeds, on_step=bar.update):
+            for s in pipeline.generate(seeds, family=family, on_step=bar.update):
                 index = s.seed - seed
                 line = written.write(
                     f"sample_{index:04d}",
@@ -160,7 +177,9 @@ def _missing(out: Path, earlier: list[dict], seed: int, count: int, settings: di
     for line in earlier:
         other = {key: line.get(key) for key in settings if line.get(key) != settings[key]}
         if other or line.get("seed") != seed + line["index"]:
-            made = ", ".join(f"{key} {line.get(key)}" for key in (*settings, "seed"))
+            made = ", ".join(
+                f"{key} {line.get(key)}" for key in (*settings, "seed") if line.get(key) is not None
+            )
             raise MdError(
                 f"--resume: {out} holds sample {line['index']} of {made}; resume with those "
                 "settings and its --seed, or give --overwrite to start again"

@@ -50,6 +50,9 @@ class _Progress:
             click.echo(f"md train: {damaged}; removed", err=True)
         if plan.start is not None:
             click.echo(f"resuming from {plan.start.folder} (step {plan.start.step})")
+        families = session.data.families
+        if families:
+            click.echo(f"families: {', '.join(families)} (labels 0 to {len(families) - 1})")
         click.echo(
             f"training {config.describe()}: {len(session.data)} records, batch "
             f"{train_config.batch} over {session.info.world} process(es), {steps} steps on "
@@ -79,7 +82,7 @@ class _Progress:
 
 
 @click.command("train")
-@click.argument("data", type=click.Path(path_type=Path))
+@click.argument("data", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--out", "-o", required=True, type=click.Path(path_type=Path), help="Run folder.")
 @component_option(
     "denoiser", help="a registered denoiser (md plugins lists them), or auto (--resume: the run's)."
@@ -136,9 +139,20 @@ class _Progress:
     type=click.FloatRange(0, 1, max_open=True),
     help=f"Long-run decay of the weight average; lower it for short runs. {_default('ema_decay')}",
 )
+@click.option(
+    "--label-dropout",
+    type=click.FloatRange(0, 1, max_open=True),
+    help="With several DATA folders: the share of samples trained as no family (what "
+    f"--guidance needs). {_default('label_dropout')}",
+)
 @click.option("--tensorboard", is_flag=True, help="Also write TensorBoard events to RUN.")
 def command(data, out, denoiser, preset, resume, device, tensorboard, **options) -> None:
     """Train a denoiser on the fitted records in DATA (a folder written by md fit).
+
+    Several DATA folders train one model of several families, each folder a family named by
+    the folder (md sample --family NAME); a share of the samples (--label-dropout) is
+    trained as no family, so that one network also learns the unconditional prediction
+    that classifier-free guidance (md sample --guidance) needs.
 
     RUN (--out) receives config.json before the first step, then every --checkpoint-every
     steps a checkpoint folder RUN/checkpoints/step-NNNNNNNN (weights, EMA weights, optimiser
@@ -153,6 +167,7 @@ def command(data, out, denoiser, preset, resume, device, tensorboard, **options)
       md fit chairs --out chair-grids --res 32
       md train chair-grids --out chair-run --preset small --steps 50000 --batch 16
       md train chair-grids --out chair-run --resume --steps 100000
+      md train grids/chair grids/table grids/lamp --out furniture --preset compact
       torchrun --nproc_per_node=4 -m md_cli train chair-grids --out run --batch 64
     """
     from mdcore import registry
@@ -163,7 +178,7 @@ def command(data, out, denoiser, preset, resume, device, tensorboard, **options)
     from mdcore.train.session import train
 
     options = {key: value for key, value in options.items() if value is not None}
-    dataset = GridDataset.load(data)
+    dataset = GridDataset.load_families(data)
     if not resume:
         denoiser = registry.pick("denoiser", denoiser, device)
     elif denoiser == "auto":

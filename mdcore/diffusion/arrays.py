@@ -148,8 +148,16 @@ def where(mask: Array, a: Array, b: Array | float) -> Array:
     return np.where(mask, a, b)
 
 
+def concatenate(parts: Sequence[Array]) -> Array:
+    """``parts`` joined along the first dimension (the batch), numpy or torch as they are."""
+    if is_torch(parts[0]):
+        return _torch().cat(list(parts))
+    return np.concatenate(parts)
+
+
 def full_labels(t: int, batch: int, like: Array) -> Array:
-    """Timestep ``t`` for every sample: int64 [B], numpy or torch (on ``like``'s device)."""
+    """Label ``t`` (a timestep, or a family) for every sample: int64 [B], numpy or torch (on
+    ``like``'s device)."""
     if is_torch(like):
         torch = _torch()
         return torch.full((batch,), t, dtype=torch.long, device=like.device)

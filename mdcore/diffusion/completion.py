@@ -160,6 +160,7 @@ def complete(
     fit_about: Mapping[str, Any] | None = None,
     source: Mesh | None = None,
     eval_points: int = 30_000,
+    family: str | None = None,
     on_step: Callable[[], Any] | None = None,
 ) -> Completed:
     """Write the one-view fit (``one_view``), the completions of ``seeds``
@@ -169,6 +170,7 @@ def complete(
         ``fit_about`` adds the fit's own (its preset).
     :param source: the whole mesh the view was taken of, if known: every result's log line
         then holds its :func:`scores` against it, from ``eval_points`` samples a surface.
+    :param family: the family the completions are generated as (a model of families).
     """
     condition = fitted.condition
     fit = out.write(
@@ -185,7 +187,7 @@ def complete(
     )
     config = pipeline.config
     lines, meshes = [], [fitted.mesh]
-    for s in pipeline.generate(seeds, condition=condition, on_step=on_step):
+    for s in pipeline.generate(seeds, condition=condition, family=family, on_step=on_step):
         name = f"complete_{s.index:04d}"
         settings = {
             "seed": s.seed,
@@ -193,6 +195,8 @@ def complete(
             "steps": config.steps,
             "free_last": condition.free_last,
         }
+        if family is not None:
+            settings |= {"family": family, "guidance": config.guidance}
         line = {"name": name, "index": s.index, "refine": config.refine}
         line |= {"seconds": round(s.seconds, 4), **settings, **scores(s.mesh, source, eval_points)}
         lines.append(out.write(name, s.x, s.mesh, record={**about, **settings}, line=line))

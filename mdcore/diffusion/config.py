@@ -26,6 +26,9 @@ class SampleConfig(StrictConfig):
     :ivar refine: regenerate the offsets with the rounded SDFs held fixed.
     :ivar cleanup: remove small parts and smooth the meshes; ``None``: raw extraction.
     :ivar batch: samples per network call; a sample does not depend on it.
+    :ivar guidance: classifier-free guidance scale of a family's samples
+        (:mod:`mdcore.diffusion.guidance`): 0 the unconditional model, 1 the family's (one
+        network call a step), more pushes further toward the family (two).
     """
 
     KIND: ClassVar[str] = "sampling config"
@@ -39,7 +42,10 @@ class SampleConfig(StrictConfig):
     refine: bool = False
     cleanup: CleanupConfig | None = SAMPLE_CLEANUP
     batch: int = 8
+    guidance: float = 1.0
 
     def __post_init__(self) -> None:
+        if not self.guidance >= 0:
+            raise FieldError("guidance", self.guidance, "must be 0 (unconditional) or more")
         if isinstance(self.batch, bool) or not isinstance(self.batch, int) or self.batch < 1:
             raise FieldError("batch", self.batch, "must be an integer of at least 1")

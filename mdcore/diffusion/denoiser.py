@@ -43,6 +43,14 @@ class DenoiserConfig(StrictConfig):
 
     KIND: ClassVar[str] = "denoiser config"
 
+    #: families the network is conditioned on (a label embedding of ``num_classes + 1``
+    #: rows, the last one "no family"); 0: unconditional. md train sets it from the data.
+    num_classes: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.num_classes, bool) or self.num_classes < 0:
+            raise FieldError("num_classes", self.num_classes, "must be 0 (no families) or more")
+
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
     #: the preset a factory uses when it is given no config
     DEFAULT_PRESET: ClassVar[str] = "small"
@@ -78,11 +86,16 @@ class Denoiser(Protocol):
 
     config: DenoiserConfig
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, t: torch.Tensor, label: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Predict epsilon.
 
         :param x: [B, V, 4] float noisy (sdf, dx, dy, dz) of every grid vertex.
         :param t: [B] int64 timestep of each sample, in [0, T).
+        :param label: [B] int64 family of each sample, in [0, num_classes], ``num_classes``
+            meaning none (what classifier-free guidance's unconditional term reads); ``None``
+            is no family for all. A network of ``num_classes`` 0 takes no label.
         :returns: [B, V, 4] the predicted noise, same dtype as ``x``.
         """
         ...

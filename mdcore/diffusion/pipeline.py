@@ -6,8 +6,9 @@ session, :meth:`md_exporters.runtime.OnnxModel.pipeline`), a sampler object, an 
 object and the grid. It owns what every verb shares: the seeds (sample i of a call starts
 from and draws from its own seed's stream, so it depends on its seed, sampler and steps
 alone), batching, the progress count, and conditioning (replacement for completion, slerped
-noise for interpolation). The arithmetic is :mod:`mdcore.diffusion.generation`'s, on the
-predictor's own arrays (torch tensors on its device, or numpy).
+noise for interpolation, a family with classifier-free guidance). The arithmetic is
+:mod:`mdcore.diffusion.generation`'s, on the predictor's own arrays (torch tensors on its
+device, or numpy).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import numpy as np
 from mdcore.diffusion.arrays import Array, SampleStreams
 from mdcore.diffusion.config import SampleConfig
 from mdcore.diffusion.generation import grids_to_meshes, sample_grids, seeded_noise
+from mdcore.diffusion.guidance import calls_per_step, family_label, guided
 from mdcore.diffusion.interpolation import frame_noises, frame_weights
 from mdcore.diffusion.loop import check_free_last
 from mdcore.diffusion.sampler import Sampler, build_sampler
@@ -40,8 +42,10 @@ class Predictor(Protocol):
     it before the first batch of each larger size (the torch predictor measures its network).
     """
 
-    def __call__(self, x: Array, t: Array) -> Array:
-        """eps [B, V, 4] predicted from x [B, V, 4] float32 at labels t [B] int64."""
+    def __call__(self, x: Array, t: Array, label: Array | None = None) -> Array:
+        """eps [B, V, 4] predicted from x [B, V, 4] float32 at labels t [B] int64, of the
+        families ``label`` [B] int64 (``num_classes``: none), which the pipeline passes only
+        for a model of families, and only for a call of a family."""
         ...
 
     def asarray(self, values: np.ndarray) -> Array:
@@ -63,6 +67,7 @@ class Sample:
     :ivar mesh: its surface, numpy arrays, cleaned as the config says; empty without one.
     :ivar seconds: its share of its batch's wall time.
     :ivar weight: an interpolation frame's weight (0 at the first seed, 1 at the second).
+    :ivar family: the family it was generated as; None: no family.
     """
 
     index: int
@@ -71,6 +76,7 @@ class Sample:
     mesh: Mesh
     seconds: float
     weight: float | None = None
+    family: str | None = None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -100,6 +106,8 @@ class Pipeline:
         name the sampler object, for the logs.
     :param about: where the samples come from (the run or export and its training step),
         for the files a verb writes.
+    :param families: the families the denoiser was trained on, in label order; empty for an
+        unconditional one.
     """
 
     def __init__(
@@ -112,8 +120,10 @@ class Pipeline:
         deform_scale: float,
         config: SampleConfig,
         about: Mapping[str, Any] | None = None,
+        families: Sequence[str] = (),
     ) -> None:
         sampler.set_timesteps(config.steps)
+        self.families = tuple(families)
         self.predictor = predictor
         self.sampler = sampler
         self.extractor = extractor
@@ -135,6 +145,7 @@ class Pipeline:
         deform_scale: float,
         config: SampleConfig,
         about: Mapping[str, Any] | None = None,
+        families: Sequence[str] = (),
     ) -> Pipeline:
         """A pipeline whose sampler is built here: ``sampler`` is the chosen sampler's name
         and factory, given ``config.options``; the config records the name."""
@@ -147,6 +158,7 @@ class Pipeline:
             deform_scale=deform_scale,
             config=dataclasses.replace(config, sampler=name),
             about=about,
+            families=families,
         )
 
     @property
@@ -174,23 +186,52 @@ class Pipeline:
         seeds: Iterable[int],
         *,
         condition: Condition | None = None,
+        family: str | None = None,
         on_step: Callable[[], Any] | None = None,
     ) -> Iterator[Sample]:
         """The samples of ``seeds`` (any iterable: taken a batch at a time), in order, batch
         by batch as they finish.
 
         :param condition: known entries every sample holds (shape completion).
+        :param family: the family every sample is generated as, guided by
+            ``config.guidance``; None: no family (the unconditional model).
         :param on_step: called after every denoiser step (a progress bar's update).
-        :raises FieldError: at the call, before any work: a condition that cannot apply.
+        :raises FieldError: at the call, before any work: a condition that cannot apply, a
+            family the model does not have.
         """
         if condition is not None:
             self.check_condition(condition)
-        return self._samples(seeds, condition, on_step)
+        predict = self._predict_eps(family)
+        return self._samples(seeds, condition, predict, family, on_step)
+
+    def check_family(self, family: str | None) -> None:
+        """:raises FieldError: ``family`` is not one of the model's, or a guidance scale
+        other than 1 is asked for without a family, which it would not guide (a verb calls
+        it before it writes anything)."""
+        family_label(self.families, family)
+        if family is None and self.config.guidance != 1:
+            raise FieldError(
+                "guidance",
+                self.config.guidance,
+                "guides the samples of a family; give --family NAME, or leave --guidance out",
+            )
+
+    def _predict_eps(self, family: str | None) -> _Guided:
+        """The loop's eps predictor for ``family`` (:func:`~mdcore.diffusion.guidance.guided`)
+        and the network rows a sample takes per step."""
+        self.check_family(family)
+        label = family_label(self.families, family)
+        scale = self.config.guidance
+        return _Guided(
+            guided(self.predictor, label, len(self.families), scale), calls_per_step(label, scale)
+        )
 
     def _samples(
         self,
         seeds: Iterable[int],
         condition: Condition | None,
+        predict: _Guided,
+        family: str | None,
         on_step: Callable[[], Any] | None,
     ) -> Iterator[Sample]:
         start = 0
@@ -198,23 +239,29 @@ class Pipeline:
             began = time.perf_counter()
             x_T, x_R, streams = seeded_noise(batch, self.grid.num_verts)
             states, meshes = self._finish(
-                self._states(x_T, x_R, streams, condition, on_step), batch
+                self._states(x_T, x_R, streams, condition, predict, on_step), batch
             )
             seconds = (time.perf_counter() - began) / len(batch)
             for i, seed in enumerate(batch):
-                yield Sample(start + i, seed, states[i], meshes[i], seconds)
+                yield Sample(start + i, seed, states[i], meshes[i], seconds, family=family)
             start += len(batch)
 
     def interpolate(
-        self, seeds: Sequence[int], frames: int, *, on_step: Callable[[], Any] | None = None
+        self,
+        seeds: Sequence[int],
+        frames: int,
+        *,
+        family: str | None = None,
+        on_step: Callable[[], Any] | None = None,
     ) -> Iterator[Sample]:
         """``frames`` shapes from the first seed's sample to the second's: each frame starts
         from the slerp of the two seeds' noises (both passes') and draws from the nearer
-        end's stream, so the end frames are :meth:`generate`'s samples of the two seeds.
+        end's stream, so the end frames are :meth:`generate`'s samples of the two seeds
+        (of ``family``, as there).
 
         :raises FieldError: at the call, before any work: not two different seeds, fewer than
-            2 frames, or a sampler that adds noise at its steps (a frame must be a smooth
-            function of its noise: DDIM with eta 0 is).
+            2 frames, a sampler that adds noise at its steps (a frame must be a smooth
+            function of its noise: DDIM with eta 0 is), or a family the model does not have.
         """
         if not getattr(self.sampler, "deterministic", False):
             raise FieldError(
@@ -224,10 +271,16 @@ class Pipeline:
                 "(ddim with eta 0)",
             )
         weights = frame_weights(seeds, frames)
-        return self._frames([int(seed) for seed in seeds], weights, on_step)
+        predict = self._predict_eps(family)
+        return self._frames([int(seed) for seed in seeds], weights, predict, family, on_step)
 
     def _frames(
-        self, seeds: list[int], weights: np.ndarray, on_step: Callable[[], Any] | None
+        self,
+        seeds: list[int],
+        weights: np.ndarray,
+        predict: _Guided,
+        family: str | None,
+        on_step: Callable[[], Any] | None,
     ) -> Iterator[Sample]:
         nearer = [seeds[0] if w < 0.5 else seeds[1] for w in weights]
         for start in range(0, len(weights), self.config.batch):
@@ -236,22 +289,30 @@ class Pipeline:
             x_T, x_R = frame_noises(seeds, weights[rows], self.grid.num_verts)
             _, _, streams = seeded_noise(nearer[rows], self.grid.num_verts)
             states, meshes = self._finish(
-                self._states(x_T, x_R, streams, None, on_step), nearer[rows]
+                self._states(x_T, x_R, streams, None, predict, on_step), nearer[rows]
             )
             seconds = (time.perf_counter() - began) / len(states)
             for i, state in enumerate(states):
                 index = start + i
-                yield Sample(index, nearer[index], state, meshes[i], seconds, float(weights[index]))
+                weight = float(weights[index])
+                yield Sample(index, nearer[index], state, meshes[i], seconds, weight, family)
 
     def states(
-        self, seeds: Iterable[int], *, on_step: Callable[[], Any] | None = None
+        self,
+        seeds: Iterable[int],
+        *,
+        family: str | None = None,
+        on_step: Callable[[], Any] | None = None,
     ) -> np.ndarray:
-        """The grid states [N, V, 4] (SDFs ±1) of ``seeds`` without their meshes: what
-        :meth:`generate` computes before extraction (:meth:`meshes` does the rest)."""
+        """The grid states [N, V, 4] (SDFs ±1) of ``seeds`` (of ``family``) without their
+        meshes: what :meth:`generate` computes before extraction (:meth:`meshes` does the
+        rest)."""
+        predict = self._predict_eps(family)
         parts = []
         for batch in _batches(seeds, self.config.batch):
             x_T, x_R, streams = seeded_noise(batch, self.grid.num_verts)
-            parts.append(self.predictor.numpy(self._states(x_T, x_R, streams, None, on_step)))
+            states = self._states(x_T, x_R, streams, None, predict, on_step)
+            parts.append(self.predictor.numpy(states))
         return np.concatenate(parts)
 
     def meshes(self, x: np.ndarray) -> list[Mesh]:
@@ -293,11 +354,12 @@ class Pipeline:
         x_R: np.ndarray,
         streams: SampleStreams,
         condition: Condition | None,
+        predict: _Guided,
         on_step: Callable[[], Any] | None,
     ) -> Array:
         """Grid states [B, V, 4] (SDFs ±1, the predictor's arrays) from the noises x_T and
         x_R [B, V, 4] of the two passes; every draw comes from ``streams``."""
-        self._check_batch(len(x_T))
+        self._check_batch(len(x_T) * predict.rows)
         asarray = self.predictor.asarray
         held: dict[str, Any] = {}
         if condition is not None:
@@ -309,7 +371,7 @@ class Pipeline:
                 "free_last": condition.free_last,
             }
         return sample_grids(
-            self.predictor,
+            predict.eps,
             self.sampler,
             asarray(x_T),
             refine_noise=asarray(x_R) if self.config.refine else None,
@@ -326,6 +388,15 @@ class Pipeline:
         if check is not None and batch > self._checked_batch:
             check(batch, self.grid.num_verts)
             self._checked_batch = batch
+
+
+@dataclasses.dataclass(frozen=True)
+class _Guided:
+    """A call's eps predictor (:func:`~mdcore.diffusion.guidance.guided`) and the network
+    batch rows it runs per sample (2 where guidance runs both terms)."""
+
+    eps: Callable[[Array, Array], Array]
+    rows: int
 
 
 def _batches(seeds: Iterable[int], size: int) -> Iterator[list[int]]:

@@ -31,7 +31,8 @@ class TorchPredictor:
     ``compile`` the network runs through ``torch.compile`` (minutes first, then faster
     steps), traced with its weights as they are after that.
 
-    :param model: ``forward(x [B, V, 4], t [B]) -> eps [B, V, 4]``, in eval mode.
+    :param model: ``forward(x [B, V, 4], t [B]) -> eps [B, V, 4]`` (and ``label`` [B] for
+        a model of families), in eval mode.
     :param precision: ``fp32`` or ``bf16``.
     """
 
@@ -47,10 +48,13 @@ class TorchPredictor:
         self.precision = precision
         self._shape_bytes: int | None = None
 
-    def __call__(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    def __call__(
+        self, x: torch.Tensor, t: torch.Tensor, label: torch.Tensor | None = None
+    ) -> torch.Tensor:
         bf16 = self.precision == "bf16"
+        inputs = (x, t) if label is None else (x, t, label)
         with torch.no_grad(), torch.autocast(self.device.type, torch.bfloat16, enabled=bf16):
-            return self.model(x, t).to(x.dtype)
+            return self.model(*inputs).to(x.dtype)
 
     def check_batch(self, batch: int, vertices: int) -> None:
         """Check, before a call on ``batch`` shapes of ``vertices`` vertices, that the
@@ -158,4 +162,5 @@ def from_run(
         deform_scale=checkpoint.config.deform_scale,
         config=config,
         about={"run": str(run), "step": checkpoint.config.step},
+        families=checkpoint.config.families,
     )

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import inspect
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -22,7 +23,7 @@ from torch import nn
 
 from mdcore import components
 from mdcore.diffusion.schedule import NoiseSchedule
-from mdcore.errors import one_line
+from mdcore.errors import MdError, one_line
 from mdcore.geometry.tetgrid import TetGrid
 from mdcore.train.commit import FileWriter, commit_folder
 from mdcore.train.ema import EMA
@@ -51,7 +52,18 @@ def build_model(
     where = Path(where) / CONFIG
     grid = components.named("grid", config.grid, where=where)(resolution=config.resolution)
     factory = components.named("denoiser", config.denoiser, where=where)
-    model = factory(grid, factory.config_class.from_dict(config.model, where))
+    model_config = factory.config_class.from_dict(config.model, where)
+    if model_config.num_classes != len(config.families):
+        raise MdError(
+            f"{where} names {len(config.families)} families but its model config has "
+            f"num_classes {model_config.num_classes}; the file was edited or is damaged"
+        )
+    model = factory(grid, model_config)
+    if config.families and "label" not in inspect.signature(model.forward).parameters:
+        raise MdError(
+            f"denoiser {config.denoiser} takes no label (its forward has no label argument), "
+            "so it cannot train on several dataset folders; train it on one folder"
+        )
     return grid, model.to(device)
 
 

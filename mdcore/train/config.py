@@ -36,6 +36,10 @@ class TrainConfig(StrictConfig):
         offsets (dx, dy, dz) get one vector drawn uniform in [-shift, shift]^3, in offset
         units. MeshDiffusion's released training shifts the offsets of the occupied cells by
         one uniform vector in [-0.005, 0.005]^3 per sample; 0.005 is that.
+    :ivar label_dropout: in a run trained on several families, the share of samples whose
+        family is dropped (given as "no family"), so that one network learns the
+        unconditional prediction that classifier-free guidance needs (Ho & Salimans 2022
+        drop 10-20%).
     """
 
     KIND: ClassVar[str] = "training config"
@@ -53,6 +57,7 @@ class TrainConfig(StrictConfig):
     log_every: int = 10
     seed: int = 0
     shift: float = 0.005
+    label_dropout: float = 0.1
 
     def __post_init__(self) -> None:
         at_least = dict(steps=1, batch=1, warmup=0, checkpoint_every=1, keep=1, log_every=1)
@@ -66,6 +71,8 @@ class TrainConfig(StrictConfig):
                 raise FieldError(name, getattr(self, name), "must be positive")
         if not self.shift >= 0:
             raise FieldError("shift", self.shift, "must be 0 or more")
+        if not 0 <= self.label_dropout < 1:
+            raise FieldError("label_dropout", self.label_dropout, "must be in [0, 1)")
         if not 0 <= self.ema_decay < 1:
             raise FieldError("ema_decay", self.ema_decay, "must be in [0, 1)")
         check_precision(self.precision)

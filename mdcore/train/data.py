@@ -9,7 +9,8 @@ global batch and keeps its own items ``rank::world``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -35,6 +36,9 @@ class GridDataset:
     :ivar grid: grid family of every record (``"bcc"``).
     :ivar resolution: grid resolution R of every record.
     :ivar deform_scale: lattice steps an offset of 1 moves a vertex, shared by every record.
+    :ivar families: the family names of a dataset of several folders (:meth:`load_families`),
+        empty for one folder.
+    :ivar labels: [N] int64 each record's family, an index into ``families``; None without.
     """
 
     folder: Path
@@ -43,6 +47,8 @@ class GridDataset:
     grid: str
     resolution: int
     deform_scale: float
+    families: tuple[str, ...] = ()
+    labels: torch.Tensor | None = None
 
     @property
     def grid_key(self) -> str:
@@ -79,6 +85,54 @@ class GridDataset:
             resolution=first.resolution,
             deform_scale=first.deform_scale,
         )
+
+    @classmethod
+    def load_families(cls, folders: Sequence[str | Path]) -> GridDataset:
+        """The records of several dataset folders as one dataset of families, each folder a
+        family named by the folder (``grids/chair grids/table``: chair and table); one folder
+        is :meth:`load`'s dataset, without families.
+
+        :raises MdError: two folders of one name, or folders of other grids or deform scales.
+        """
+        folders = [Path(folder) for folder in folders]
+        if len(folders) == 1:
+            return cls.load(folders[0])
+        names = [folder.name for folder in folders]
+        twice = sorted({name for name in names if names.count(name) > 1})
+        if twice:
+            raise MdError(
+                f"two dataset folders are named {', '.join(twice)}: a family is named by its "
+                "folder, so give each family's records a folder of its own name"
+            )
+        parts = [cls.load(folder) for folder in folders]
+        first = parts[0]
+        for part in parts[1:]:
+            if (part.grid_key, part.deform_scale) != (first.grid_key, first.deform_scale):
+                raise MdError(
+                    f"records in {part.folder} are {part.grid_key} with deform_scale "
+                    f"{part.deform_scale} but those in {first.folder} are {first.grid_key} with "
+                    f"{first.deform_scale}; fit every family on one grid with one fit preset"
+                )
+        labels = [torch.full((len(part),), i, dtype=torch.int64) for i, part in enumerate(parts)]
+        return replace(
+            first,
+            x=torch.cat([part.x for part in parts]),
+            names=tuple(f"{part.folder.name}/{name}" for part in parts for name in part.names),
+            families=tuple(names),
+            labels=torch.cat(labels),
+        )
+
+    def source(self) -> dict[str, object]:
+        """Where the records came from, as a run's config.json keeps it: the folder and the
+        record count, and for families each one's folder and count."""
+        if not self.families:
+            return {"folder": str(self.folder), "records": len(self)}
+        counts = torch.bincount(self.labels, minlength=len(self.families)).tolist()
+        return {
+            "folder": str(self.folder.parent),
+            "records": len(self),
+            "families": {name: n for name, n in zip(self.families, counts, strict=True)},
+        }
 
     def check_grid(self, grid: TetGrid, what: str = "the run") -> None:
         """Raise unless the records were fitted on ``grid``."""

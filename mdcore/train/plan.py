@@ -68,6 +68,13 @@ def _check_same_run(
             f"records in {data.folder} are {data.grid_key} but the run is {existing.grid_key}; "
             f"train on data fitted on {existing.grid_key}, or start a new run in another folder"
         )
+    if data.families != existing.families:
+        had = ", ".join(existing.families) or "no families (one folder)"
+        given = ", ".join(data.families) or "no families (one folder)"
+        raise MdError(
+            f"{run} was trained on {had} but the data given has {given}; give the run's "
+            f"dataset folders in that order, or start a new run in another folder"
+        )
     if data.deform_scale != existing.deform_scale:
         raise MdError(
             f"records in {data.folder} have deform_scale {data.deform_scale} but the run was "
@@ -101,15 +108,16 @@ def _new_run(
     return RunConfig(
         denoiser=denoiser,
         preset=preset,
-        model=config_class.preset(preset).to_dict(),
+        model=config_class.preset(preset, num_classes=len(data.families)).to_dict(),
         grid=data.grid,
         resolution=data.resolution,
         deform_scale=data.deform_scale,
         schedule=(schedule or NoiseSchedule()).to_dict(),
         train=TrainConfig.from_dict(options).to_dict(),
-        data={"folder": str(data.folder), "records": len(data)},
+        data=data.source(),
         version=mdcore.__version__,
         run_id=new_run_id(),
+        families=data.families,
     )
 
 
@@ -160,7 +168,7 @@ def plan_run(
     kept = dataclasses.replace(
         own,
         train=_resumed(run, own, options),
-        data={"folder": str(data.folder), "records": len(data)},
+        data=data.source(),
         version=mdcore.__version__,
         run_id=own.run_id or new_run_id(),
     )

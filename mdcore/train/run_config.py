@@ -46,6 +46,9 @@ class RunConfig(StrictConfig):
         config at the top of a run folder (its checkpoints hold their steps), except in the
         flat layout of runs written before ``checkpoints/``, whose one checkpoint lies at
         the top beside it.
+    :ivar families: the families a run of several dataset folders was trained on, in label
+        order (the network's ``num_classes``); empty for an unconditional run (and left out of
+        its file, as in runs written before md had families).
     """
 
     KIND: ClassVar[str] = "run config"
@@ -62,6 +65,7 @@ class RunConfig(StrictConfig):
     version: str
     run_id: str = ""
     step: int = 0
+    families: tuple[str, ...] = ()
 
     @property
     def grid_key(self) -> str:
@@ -83,6 +87,8 @@ class RunConfig(StrictConfig):
         values = self.to_dict()
         if self.step == 0:
             del values["step"]
+        if not self.families:
+            del values["families"]
         return json.dumps(values, indent=2) + "\n"
 
 

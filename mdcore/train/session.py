@@ -100,12 +100,16 @@ class TrainSession:
         state = load_train_state(start.folder, start.config, t.model, t.ema, t.optimizer)
         return state.seconds
 
-    def _batch(self, step: int) -> torch.Tensor:
-        """This process's clean grids of ``step``, [b, V, 4] on the device."""
-        x0 = self.data.x[torch.from_numpy(self.order.indices(step))]
+    def _batch(self, step: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """This process's clean grids of ``step``, [b, V, 4] on the device, and their
+        families [b] int64 (None in a run without)."""
+        rows = torch.from_numpy(self.order.indices(step))
+        x0, labels = self.data.x[rows], self.data.labels
         if self.device.type == "cuda":
             x0 = x0.pin_memory()
-        return x0.to(self.device, non_blocking=True)
+        if labels is not None:
+            labels = labels[rows].to(self.device)
+        return x0.to(self.device, non_blocking=True), labels
 
     def _elapsed(self) -> float:
         return self.seconds + time.perf_counter() - self._began
@@ -179,7 +183,8 @@ class TrainSession:
             for step in range(self.config.step, cfg.steps):
                 # the step and the checkpoint after it run whole: a signal is acted on after
                 with stop.deferred():
-                    window.losses.append(self.trainer.step(self._batch(step), step))
+                    x0, labels = self._batch(step)
+                    window.losses.append(self.trainer.step(x0, step, labels))
                     done = step + 1
                     if on_step is not None:
                         on_step(done)

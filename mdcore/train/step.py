@@ -29,7 +29,7 @@ from mdcore.train.distributed import DistInfo
 from mdcore.train.ema import EMA
 
 #: streams of :func:`derived_seed`, so that no two uses of one seed draw the same numbers
-_INIT, _DRAWS, _DROPOUT = 0, 1, 2
+_INIT, _DRAWS, _DROPOUT, _LABELS = 0, 1, 2, 3
 
 
 def derived_seed(seed: int, *parts: int) -> int:
@@ -75,6 +75,23 @@ def step_draws(
     shift = (torch.rand((b, 3), generator=g, device=device) * 2 - 1) * config.shift
     mine = slice(info.rank, None, info.world)
     return t[mine], noise[mine], shift[mine]
+
+
+def dropped_labels(
+    config: TrainConfig,
+    num_classes: int,
+    labels: torch.Tensor,
+    step: int,
+    generator: torch.Generator,
+    info: DistInfo,
+) -> torch.Tensor:
+    """This process's families ``labels`` [b] of ``step`` with ``config.label_dropout`` of the
+    global batch's items set to ``num_classes`` ("no family"), drawn from a stream of their
+    own (the other draws of the step are those of a run without families)."""
+    g = generator.manual_seed(derived_seed(config.seed, _LABELS, step))
+    drop = torch.rand((config.batch,), generator=g, device=generator.device)
+    drop = drop[info.rank :: info.world] < config.label_dropout
+    return torch.where(drop, torch.full_like(labels, num_classes), labels)
 
 
 @contextmanager
@@ -148,25 +165,35 @@ class Trainer:
             self.config, self.schedule.num_timesteps, step, vertices, self.generator, self.info
         )
 
-    def loss(self, x0: torch.Tensor, step: int) -> torch.Tensor:
-        """The loss of ``step`` on this process's clean grids ``x0`` [b, V, 4]."""
+    def loss(self, x0: torch.Tensor, step: int, labels: torch.Tensor | None = None) -> torch.Tensor:
+        """The loss of ``step`` on this process's clean grids ``x0`` [b, V, 4] of families
+        ``labels`` [b] int64 (a run with families; some are dropped, see
+        :func:`dropped_labels`)."""
         t, noise, shift = self.draws(step, x0.shape[1])
         x_t = self.schedule.q_sample(shift_offsets(x0, shift), t, noise)
+        inputs = (x_t, t)
+        if labels is not None:
+            num_classes = self.model.config.num_classes
+            labels = dropped_labels(
+                self.config, num_classes, labels, step, self.generator, self.info
+            )
+            inputs = (x_t, t, labels)
         seed = derived_seed(self.config.seed, _DROPOUT, step, self.info.rank)
         bf16 = self.config.precision == "bf16"
         with (
             _seeded_global_rng(seed, self.device),
             torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16),
         ):
-            predicted = self.runner(x_t, t)
+            predicted = self.runner(*inputs)
         return eps_loss(predicted, noise)
 
-    def step(self, x0: torch.Tensor, step: int) -> torch.Tensor:
-        """One optimisation step; returns this process's loss, detached, on the device (no
-        host sync: the session reads losses back in batches)."""
+    def step(self, x0: torch.Tensor, step: int, labels: torch.Tensor | None = None) -> torch.Tensor:
+        """One optimisation step on ``x0`` [b, V, 4] (of families ``labels`` [b], if the run
+        has them); returns this process's loss, detached, on the device (no host sync: the
+        session reads losses back in batches)."""
         for group in self.optimizer.param_groups:
             group["lr"] = self.lr_at(step)
-        loss = self.loss(x0, step)
+        loss = self.loss(x0, step, labels)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip)

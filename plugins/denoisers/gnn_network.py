@@ -23,7 +23,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from md_plugins.denoisers.gnn import GNNConfig
-from md_plugins.denoisers.layers import GRID_CHANNELS, TimestepEmbedding, check_inputs, zero_init
+from md_plugins.denoisers.layers import (
+    GRID_CHANNELS,
+    TimestepEmbedding,
+    check_inputs,
+    embed_label,
+    label_embedding,
+    zero_init,
+)
 from mdcore.geometry.tetgrid import TetGrid
 
 
@@ -98,6 +105,7 @@ class GNN(nn.Module):
         self._register_grid_buffers(grid)
         emb_dim = 4 * cfg.width
         self.embed_time = TimestepEmbedding(cfg.width, emb_dim)
+        self.embed_label = label_embedding(cfg.num_classes, emb_dim)
         self.embed_in = nn.Sequential(
             nn.Linear(GRID_CHANNELS + 3, cfg.width), nn.SiLU(), nn.Linear(cfg.width, cfg.width)
         )
@@ -113,10 +121,13 @@ class GNN(nn.Module):
         for name, value in edge_buffers(grid).items():
             self.register_buffer(name, torch.tensor(value), persistent=False)
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """:param x: [B, V, 4] noisy grids. :param t: [B] int64. :returns: eps [B, V, 4]."""
+    def forward(
+        self, x: torch.Tensor, t: torch.Tensor, label: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """:param x: [B, V, 4] noisy grids. :param t: [B] int64. :param label: [B] int64
+        families (:class:`~mdcore.diffusion.denoiser.Denoiser`). :returns: eps [B, V, 4]."""
         check_inputs(self.grid, x, t)
-        emb = self.embed_time(t)
+        emb = embed_label(self.embed_time(t), self.embed_label, label)
         verts = self.verts.expand(x.shape[0], -1, -1)
         h = self.embed_in(torch.cat([x, verts], dim=-1))
         edges = EdgeTables(self.dst, self.src, self.offsets, self.inv_degree)

@@ -1,4 +1,5 @@
-"""Pieces both built-in denoisers use: the timestep embedding, input checks, zero init."""
+"""Pieces the built-in denoisers share: the timestep and family embeddings, input checks,
+zero init."""
 
 from __future__ import annotations
 
@@ -39,6 +40,52 @@ class TimestepEmbedding(nn.Module):
         """:param t: [B] int64 timesteps. :returns: [B, out_dim]."""
         angles = t.to(self.frequencies.dtype)[:, None] * self.frequencies[None, :]
         return self.mlp(torch.cat([angles.sin(), angles.cos()], dim=1))
+
+
+class LabelEmbedding(nn.Module):
+    """A learnt vector per family and one more for "no family" (row ``num_classes``), added
+    to the timestep embedding: classifier-free guidance's one network for both terms.
+
+    :param num_classes: families, at least 1.
+    :param out_dim: embedding size (the timestep embedding's).
+    """
+
+    def __init__(self, num_classes: int, out_dim: int) -> None:
+        super().__init__()
+        self.num_classes = num_classes
+        self.table = nn.Embedding(num_classes + 1, out_dim)
+
+    def forward(self, label: torch.Tensor | None, batch: int) -> torch.Tensor:
+        """:param label: [B] int64 in [0, num_classes], or None (no family for all).
+        :returns: [B, out_dim]."""
+        if label is None:
+            return self.table.weight[-1:].expand(batch, -1)
+        return self.table(label)
+
+
+def embed_label(
+    emb: torch.Tensor, embedding: LabelEmbedding | None, label: torch.Tensor | None
+) -> torch.Tensor:
+    """The timestep embedding ``emb`` [B, D] with the family's added, where the network has
+    families; an unconditional network refuses a label."""
+    if embedding is None:
+        if label is not None:
+            raise MdError(
+                "this network was trained without families, so it takes no label; sample it "
+                "without --family"
+            )
+        return emb
+    if label is not None and (label.dim() != 1 or label.shape[0] != emb.shape[0]):
+        raise MdError(
+            f"label must hold one family per sample, [{emb.shape[0]}]; got {list(label.shape)}"
+        )
+    return emb + embedding(label, emb.shape[0])
+
+
+def label_embedding(num_classes: int, out_dim: int) -> LabelEmbedding | None:
+    """The family embedding of a network with ``num_classes`` families; None without (so an
+    unconditional network's weights are what they were before md had families)."""
+    return LabelEmbedding(num_classes, out_dim) if num_classes else None
 
 
 def check_inputs(grid: TetGrid, x: torch.Tensor, t: torch.Tensor) -> None:

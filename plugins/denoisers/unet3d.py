@@ -63,6 +63,7 @@ class UNet3DConfig(DenoiserConfig):
     }
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if not self.channel_mult or self.num_res_blocks < 1:
             raise MdError("a U-Net needs at least one level and one res block per level")
         channels = self.level_channels()

@@ -21,7 +21,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from md_plugins.denoisers.channels_last import GroupNorm, cuda_channels_last, heads_to_volume
-from md_plugins.denoisers.layers import GRID_CHANNELS, TimestepEmbedding, check_inputs, zero_init
+from md_plugins.denoisers.layers import (
+    GRID_CHANNELS,
+    TimestepEmbedding,
+    check_inputs,
+    embed_label,
+    label_embedding,
+    zero_init,
+)
 from md_plugins.denoisers.unet3d import UNet3DConfig
 from md_plugins.denoisers.unet3d_bcc import UNet3DBCCConfig
 from mdcore.errors import MdError
@@ -167,6 +174,7 @@ class UNet3D(nn.Module):
         # on the default device, so that `with torch.device(...)` builds the whole network there
         self._register_embedding(grid, torch.get_default_device())
         self.embed_time = TimestepEmbedding(cfg.width, emb_dim)
+        self.embed_label = label_embedding(cfg.num_classes, emb_dim)
         self.conv_in = nn.Conv3d(self.in_channels, cfg.width, 3, padding=1)
         self.encoder, skips = _encoder(cfg, emb_dim, attend)
         top = cfg.level_channels()[-1]
@@ -187,10 +195,13 @@ class UNet3D(nn.Module):
         # kept, not looked up per call: a compiled forward guards on what it reads
         self.register_buffer("sites", flat_index(grid, device), persistent=False)  # [V]
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """:param x: [B, V, 4] noisy grids. :param t: [B] int64. :returns: eps [B, V, 4]."""
+    def forward(
+        self, x: torch.Tensor, t: torch.Tensor, label: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """:param x: [B, V, 4] noisy grids. :param t: [B] int64. :param label: [B] int64
+        families (:class:`~mdcore.diffusion.denoiser.Denoiser`). :returns: eps [B, V, 4]."""
         check_inputs(self.grid, x, t)
-        emb = self.embed_time(t)
+        emb = embed_label(self.embed_time(t), self.embed_label, label)
         skips = self._encode(self._layout(self._volume(x)), emb)
         h = skips[-1]
         for stage in self.middle:

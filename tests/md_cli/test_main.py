@@ -150,7 +150,7 @@ def test_a_field_error_names_the_flag_that_set_the_field():
         (
             ["train", "data", "--steps", "many"],
             "Invalid value for '--steps': 'many' is not a valid integer range. "
-            "Usage: md train [OPTIONS] DATA ('md train --help' says more)",
+            "Usage: md train [OPTIONS] DATA... ('md train --help' says more)",
         ),
         (
             ["bench", "sample", "--bogus"],

@@ -281,3 +281,33 @@ def test_a_batch_the_machine_cannot_hold_is_one_line_before_any_sample(
     # the batch a call runs is what its seeds fill: --n 3 fits whatever --batch says
     sample(cli, tiny_unet_run, tmp_path / "small", "--n", "3", "--batch", "8", "--steps", "2")
     assert len((tmp_path / "small" / "samples.jsonl").read_text().splitlines()) == 3
+
+
+def test_a_family_is_sampled_as_asked_and_recorded(cli, tiny_family_run, tmp_path):
+    common = ("--n", "2", "--steps", "4", "--no-preview", "--raw")
+    sample(cli, tiny_family_run, tmp_path / "none", *common)
+    sample(cli, tiny_family_run, tmp_path / "blob", *common, "--family", "blob", "--guidance", "2")
+    lines = [
+        json.loads(line)
+        for line in (tmp_path / "blob" / "samples.jsonl").read_text().split("\n")
+        if line
+    ]
+    assert [(line["family"], line["guidance"]) for line in lines] == [("blob", 2.0)] * 2
+    none = (tmp_path / "none" / "samples.jsonl").read_text()
+    assert "family" not in none and "guidance" not in none
+    blob = load_record(tmp_path / "blob" / lines[0]["record"]).deform
+    assert (blob - load_record(tmp_path / "none" / lines[0]["record"]).deform).abs().max() > 1e-3
+
+
+def test_a_family_the_model_lacks_is_one_line_before_any_file(
+    cli, tiny_family_run, tiny_unet_run, tmp_path
+):
+    for run, family, said in (
+        (tiny_family_run, "chair", "the model's families are ball, blob"),
+        (tiny_unet_run, "ball", "trained without families"),
+    ):
+        result = CliRunner().invoke(
+            cli, ["sample", str(run), "--out", str(tmp_path / "o"), "--family", family]
+        )
+        assert result.exit_code != 0 and said in result.output, result.output
+        assert len(result.output.strip().splitlines()) == 1 and not (tmp_path / "o").exists()

@@ -173,10 +173,10 @@ def test_ctrl_c_ends_the_step_writes_a_checkpoint_and_says_how_to_go_on(
 
     real_step = Trainer.step
 
-    def step_interrupted_at_1(self, x0, step):
+    def step_interrupted_at_1(self, x0, step, labels=None):
         if step == 1:  # the second step: Ctrl-C lands before its update
             signal.raise_signal(signal.SIGINT)
-        return real_step(self, x0, step)
+        return real_step(self, x0, step, labels)
 
     monkeypatch.setattr(Trainer, "step", step_interrupted_at_1)
     run = tmp_path / "run"
@@ -318,3 +318,19 @@ def test_an_old_run_resumes_and_its_next_checkpoint_goes_into_checkpoints(cli, d
     top = json.loads((old / "config.json").read_text())  # the old checkpoint's step stays
     assert top["step"] == 2 and top["train"]["steps"] == 3 and len(top["run_id"]) == 16
     assert read_config(old).run_id == top["run_id"] and load_checkpoint(old).config.step == 3
+
+
+def test_several_folders_train_one_model_of_their_families(cli, tmp_path):
+    folders = [write_dataset(tmp_path / name, count=2, seed=i) for i, name in enumerate("ab")]
+    run = tmp_path / "run"
+    result = invoke(cli, *folders, "--out", run, *TINY, "--steps", "2", "--label-dropout", "0.5")
+    assert result.exit_code == 0, result.output
+    assert "families: a, b (labels 0 to 1)" in result.output
+    config = read_config(run)
+    assert config.families == ("a", "b") and config.model["num_classes"] == 2
+    assert config.train["label_dropout"] == 0.5
+    assert config.data["families"] == {"a": 2, "b": 2}
+    model = load_checkpoint(run, "cpu").model
+    assert model.embed_label.table.weight.shape[0] == 3  # two families and "no family"
+    again = invoke(cli, folders[0], "--out", run, "--resume", "--steps", "4")
+    assert again.exit_code != 0 and "was trained on a, b" in again.output

@@ -455,3 +455,37 @@ def test_onnx_export_matches_torch_at_any_batch(cls, tmp_path):
         (got,) = session.run(None, {"x": x.numpy(), "t": t.numpy()})
         assert got.shape == expected.shape
         assert np.abs(got - expected).max() <= 1e-4 * np.abs(expected).max()
+
+
+# families ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("cls", DENOISERS)
+def test_a_family_label_changes_the_prediction_and_none_is_the_null_label(cls):
+    grid = bcc_grid(8)
+    model = tiny(cls, grid, num_classes=3)
+    x = torch.randn(2, grid.num_verts, 4, generator=torch.Generator().manual_seed(1))
+    t = torch.tensor([10, 600])
+    with torch.no_grad():
+        eps = {label: model(x, t, torch.full((2,), label)) for label in range(4)}
+        unlabelled = model(x, t)
+    for a in range(4):
+        for b in range(a):
+            assert (eps[a] - eps[b]).abs().max() > 1e-4, (a, b)
+    torch.testing.assert_close(unlabelled, eps[3], rtol=0, atol=0)  # row 3: "no family"
+    mixed = model(x, t, torch.tensor([0, 2]))  # each row reads its own label
+    torch.testing.assert_close(mixed[0], eps[0][0], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(mixed[1], eps[2][1], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("cls", DENOISERS)
+def test_a_network_without_families_has_no_label_weights_and_refuses_a_label(cls):
+    grid = bcc_grid(8)
+    model = tiny(cls, grid)
+    assert not any("label" in name for name in model.state_dict())
+    x = torch.zeros(1, grid.num_verts, 4)
+    with pytest.raises(MdError, match="trained without families"):
+        model(x, torch.zeros(1, dtype=torch.long), torch.zeros(1, dtype=torch.long))
+    conditional = tiny(cls, grid, num_classes=2)
+    with pytest.raises(MdError, match="one family per sample"):
+        conditional(x, torch.zeros(1, dtype=torch.long), torch.zeros(2, dtype=torch.long))

@@ -111,3 +111,32 @@ def test_processes_share_out_the_global_batch():
         parts = [order.indices(step) for order in ranks]
         interleaved = np.stack(parts, axis=1).reshape(-1)
         assert np.array_equal(interleaved, single.indices(step))
+
+
+def test_several_folders_are_families_named_by_their_folders(tmp_path):
+    write_dataset(tmp_path / "chair", count=3)
+    write_dataset(tmp_path / "table", count=2, seed=1)
+    data = GridDataset.load_families([tmp_path / "chair", tmp_path / "table"])
+    assert data.families == ("chair", "table")
+    assert data.labels.tolist() == [0, 0, 0, 1, 1]
+    table = GridDataset.load(tmp_path / "table")
+    assert torch.equal(data.x[3:], table.x)
+    assert data.names[3:] == tuple(f"table/{name}" for name in table.names)
+    assert data.source() == {
+        "folder": str(tmp_path),
+        "records": 5,
+        "families": {"chair": 3, "table": 2},
+    }
+    one = GridDataset.load_families([tmp_path / "chair"])
+    assert one.families == () and one.labels is None
+    assert one.source() == {"folder": str(tmp_path / "chair"), "records": 3}
+
+
+def test_families_of_one_name_or_of_two_grids_are_refused(tmp_path):
+    write_dataset(tmp_path / "a" / "chair")
+    write_dataset(tmp_path / "b" / "chair")
+    write_dataset(tmp_path / "table", resolution=16)
+    with pytest.raises(MdError, match="two dataset folders are named chair"):
+        GridDataset.load_families([tmp_path / "a" / "chair", tmp_path / "b" / "chair"])
+    with pytest.raises(MdError, match="bcc-16 .* bcc-8"):
+        GridDataset.load_families([tmp_path / "a" / "chair", tmp_path / "table"])

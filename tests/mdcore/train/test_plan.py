@@ -149,3 +149,22 @@ def test_the_writer_lock_and_temp_files_of_a_killed_run_leave_a_folder_new(data,
         ".config.json.0123456789abcdef.tmp",
         LOCK_NAME,
     ]
+
+
+def test_a_run_of_families_records_them_and_resuming_needs_the_same(tmp_path):
+    folders = [write_dataset(tmp_path / name) for name in ("chair", "table")]
+    families = GridDataset.load_families(folders)
+    config = held(families, tmp_path / "run")
+    assert config.families == ("chair", "table") and config.model["num_classes"] == 2
+    assert json.loads(config.file_text())["families"] == ["chair", "table"]
+    for other in (GridDataset.load_families(folders[::-1]), GridDataset.load(folders[0])):
+        with pytest.raises(MdError, match="was trained on chair, table but the data"):
+            plan_run(other, tmp_path / "run", resume=True)
+    plan = plan_run(families, tmp_path / "run", resume=True)
+    assert plan.config.families == ("chair", "table")
+
+
+def test_a_run_without_families_writes_none_into_its_config(data, tmp_path):
+    config = held(data, tmp_path / "run")
+    assert config.families == () and config.model["num_classes"] == 0
+    assert "families" not in json.loads(config.file_text())

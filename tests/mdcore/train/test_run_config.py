@@ -47,7 +47,13 @@ def test_it_round_trips_in_field_order(tmp_path):
     write_config(tmp_path, a_config())
     assert read_run_config(tmp_path) == a_config()
     keys = list(json.loads((tmp_path / "config.json").read_text()))
-    assert keys == [f.name for f in dataclasses.fields(RunConfig)]
+    assert keys == [f.name for f in dataclasses.fields(RunConfig)][:-1]  # no families
+    families = dataclasses.replace(a_config(), families=("chair", "table"))
+    write_config(tmp_path, families)
+    assert read_run_config(tmp_path) == families
+    assert list(json.loads((tmp_path / "config.json").read_text())) == [
+        f.name for f in dataclasses.fields(RunConfig)
+    ]
 
 
 def test_the_top_of_a_run_folder_holds_no_step_and_old_files_no_run_id(tmp_path):

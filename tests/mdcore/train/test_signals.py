@@ -25,10 +25,10 @@ def test_a_signal_mid_step_finishes_the_step_and_checkpoints_it(data, tmp_path, 
     session = open_run(data, cut, denoiser="gnn", preset="tiny", options=options)
     real_step = session.trainer.step
 
-    def step_signalled_at_4(x0, step):
+    def step_signalled_at_4(x0, step, labels=None):
         if step == 4:  # the fifth step: the signal lands before its update
             signal.raise_signal(signum)
-        return real_step(x0, step)
+        return real_step(x0, step, labels)
 
     session.trainer.step = step_signalled_at_4
     before = signal.getsignal(signum)  # a background job (nohup, CI) may ignore SIGINT

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
+import mdcore
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.train.config import TrainConfig
 from mdcore.train.distributed import DistInfo
-from mdcore.train.step import Trainer, shift_offsets, step_draws
+from mdcore.train.step import Trainer, dropped_labels, shift_offsets, step_draws
 from tests.mdcore.train.helpers import tiny_unet
 
 
@@ -83,3 +86,41 @@ def test_the_learning_rate_warms_up_linearly():
     assert [trainer.lr_at(s) for s in range(6)] == pytest.approx(
         [2.5e-4, 5e-4, 7.5e-4, 1e-3, 1e-3, 1e-3]
     )
+
+
+def test_dropped_labels_are_the_global_batch_cut_by_rank_and_a_share_near_the_rate():
+    config = TrainConfig(batch=64, seed=5, label_dropout=0.25)
+    generator = torch.Generator()
+    labels = torch.arange(64) % 3
+    whole = dropped_labels(config, 3, labels, 7, generator, DistInfo())
+    for rank in (0, 1):
+        part = dropped_labels(config, 3, labels[rank::2], 7, generator, DistInfo(rank, 2))
+        assert torch.equal(part, whole[rank::2])
+    kept = whole != 3
+    assert torch.equal(whole[kept], labels[kept])  # the rest keep their family
+    shares = [
+        (dropped_labels(config, 3, labels, s, generator, DistInfo()) == 3).float().mean()
+        for s in range(50)
+    ]
+    assert abs(float(torch.stack(shares).mean()) - 0.25) < 0.03
+    assert torch.equal(dropped_labels(config, 3, labels, 7, generator, DistInfo()), whole)
+    none = dropped_labels(dataclasses.replace(config, label_dropout=0.0), 3, labels, 7,
+                          generator, DistInfo())  # fmt: skip
+    assert torch.equal(none, labels)
+
+
+def test_a_step_trains_the_rows_of_the_families_it_reads_and_no_other():
+    grid = mdcore.get("grid", "bcc")(resolution=8)
+    factory = mdcore.get("denoiser", "gnn")
+    torch.manual_seed(0)
+    model = factory(grid, factory.config_class.preset("tiny", num_classes=3))
+    table = model.embed_label.table.weight
+    before = table.detach().clone()
+    config = TrainConfig(batch=4, warmup=0, label_dropout=0.0)
+    trainer = Trainer(model, NoiseSchedule(), config, torch.device("cpu"))
+    x0 = torch.randn(4, grid.num_verts, 4)
+    for step in range(3):  # the first trains the zeroed output layer alone
+        trainer.step(x0, step, torch.tensor([0, 0, 2, 0]))
+    moved = (table.detach() - before).abs().amax(dim=1)
+    assert moved[0] > 0 and moved[2] > 0
+    assert moved[1] == 0 and moved[3] == 0  # family 1 and "no family" were not read
