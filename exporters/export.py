@@ -1,9 +1,10 @@
 """``md export``: a trained denoiser to ONNX, checked against torch with onnxruntime.
 
-The graph holds the denoiser alone: inputs ``x`` [B, V, 4] float32 and ``t`` [B] int64, output
-``eps`` [B, V, 4] float32, with a symbolic batch. Everything around it (schedule, sampler,
-rounding, refinement, extraction, clean-up) runs in numpy in :mod:`md_exporters.runtime`,
-which reads ``model.json`` beside the file.
+The graph holds the denoiser alone: inputs ``x`` [B, V, 4] float32 and ``t`` [B] int64 (and,
+for a model of families, ``label`` [B] int64), output ``eps`` [B, V, 4] float32, with a
+symbolic batch. Everything around it (schedule, sampler, guidance, rounding, refinement,
+extraction, clean-up) runs in numpy in :mod:`md_exporters.runtime`, which reads
+``model.json`` beside the file.
 """
 
 from __future__ import annotations
@@ -33,6 +34,9 @@ TOLERANCE = {"fp32": 1e-4, "fp16": 2e-2}
 
 PARITY_BATCHES = (1, 3)
 
+#: the graph's inputs, in order; ``label`` only in a model of families
+GRAPH_INPUTS = ("x", "t", "label")
+
 
 class ExportError(MdError):
     """An export that cannot be made or that does not compute what torch computes."""
@@ -46,8 +50,12 @@ class _AsFloat32(torch.nn.Module):
         self.model = model.to(dtype)
         self.dtype = dtype
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        return self.model(x.to(self.dtype), t).float()
+    def forward(
+        self, x: torch.Tensor, t: torch.Tensor, label: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        # no label argument for an unconditional network: a plugin's may not take one
+        labels = () if label is None else (label,)
+        return self.model(x.to(self.dtype), t, *labels).float()
 
 
 @dataclass(frozen=True)
@@ -96,13 +104,14 @@ def export_onnx(
         # a copy: the float32 network stays the reference that parity is measured against
         model = _AsFloat32(copy.deepcopy(reference), torch.float16)
     num_verts = checkpoint.grid.num_verts
+    num_classes = len(checkpoint.config.families)
     parity: list[Parity] = []
 
     def export_and_check(tmp: Path) -> None:
         stage(EXPORT_STAGES[0])
-        _export(model, num_verts, tmp, opset)
+        _export(model, num_verts, tmp, opset, num_classes)
         stage(EXPORT_STAGES[1])
-        parity.extend(check_parity(reference, tmp, num_verts, dtype))
+        parity.extend(check_parity(reference, tmp, num_verts, dtype, num_classes))
         _require_parity(parity, dtype)
 
     atomic_write(out, export_and_check)
@@ -134,6 +143,8 @@ def _model_json(checkpoint, out: Path, *, ema: bool, dtype: str, opset: int, par
         "sha256": sha256_of(out),
         "parity": [{"batch": p.batch, "max_rel_error": p.max_rel_error} for p in parity],
     }
+    if config.families:  # left out otherwise: an unconditional export's file is as it was
+        meta["families"] = list(config.families)
     return {**meta, "fields_sha256": fields_sha256(meta)}
 
 
@@ -147,11 +158,22 @@ def _require_parity(parity: Sequence[Parity], dtype: str) -> None:
         )
 
 
-def _example(batch: int, num_verts: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _example(
+    batch: int, num_verts: int, seed: int, num_classes: int = 0
+) -> tuple[torch.Tensor, ...]:
+    """Seeded inputs of the graph: x [B, V, 4], t [B], and for a model of ``num_classes``
+    families label [B]: row 0 a family, the last row (where B > 1) the null label
+    ``num_classes``, so that parity covers both; the rest either."""
     g = torch.Generator().manual_seed(seed)
     x = torch.randn(batch, num_verts, 4, generator=g)
     t = torch.randint(0, 1000, (batch,), generator=g)
-    return x, t
+    if not num_classes:
+        return x, t
+    label = torch.randint(0, num_classes + 1, (batch,), generator=g)
+    label[0] = int(torch.randint(0, num_classes, (), generator=g))
+    if batch > 1:
+        label[-1] = num_classes
+    return x, t, label
 
 
 def _upsample_by_copies(input, output_size=None, scale_factors=None):
@@ -195,17 +217,21 @@ def _quiet_exporter() -> Iterator[None]:
         exporter_log.setLevel(level)
 
 
-def _export(model: torch.nn.Module, num_verts: int, path: Path, opset: int) -> None:
+def _export(
+    model: torch.nn.Module, num_verts: int, path: Path, opset: int, num_classes: int = 0
+) -> None:
     # The dynamo exporter: the TorchScript one silently miscompiles the GNN's index_add.
     batch = torch.export.Dim("batch", min=1)
+    example = _example(2, num_verts, 0, num_classes)
+    names = list(GRAPH_INPUTS[: len(example)])
     with _quiet_exporter():
         program = torch.onnx.export(
             model,
-            _example(2, num_verts, 0),
+            example,
             dynamo=True,
-            input_names=["x", "t"],
+            input_names=names,
             output_names=["eps"],
-            dynamic_shapes={"x": {0: batch}, "t": {0: batch}},
+            dynamic_shapes={name: {0: batch} for name in names},
             opset_version=opset,
             external_data=False,
             custom_translation_table={torch.ops.aten.upsample_nearest3d.vec: _upsample_by_copies},
@@ -215,11 +241,16 @@ def _export(model: torch.nn.Module, num_verts: int, path: Path, opset: int) -> N
 
 
 def check_parity(
-    reference: torch.nn.Module, path: Path, num_verts: int, dtype: str = "fp32"
+    reference: torch.nn.Module,
+    path: Path,
+    num_verts: int,
+    dtype: str = "fp32",
+    num_classes: int = 0,
 ) -> list[Parity]:
     """Max relative error ``max|ort - torch| / max|torch|`` at each of ``PARITY_BATCHES``,
-    against the float32 ``reference``; an onnxruntime that cannot run the graph is an
-    :class:`ExportError` naming the node."""
+    against the float32 ``reference``, with labels of families and the null label for a
+    model of ``num_classes`` families (:func:`_example`); an onnxruntime that cannot run the
+    graph is an :class:`ExportError` naming the node."""
     import onnxruntime as ort
 
     figures = []
@@ -228,10 +259,12 @@ def check_parity(
         options.log_severity_level = 4  # a failing node is reported below, once
         session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         for i, batch in enumerate(PARITY_BATCHES):
-            x, t = _example(batch, num_verts, 100 + i)
+            inputs = _example(batch, num_verts, 100 + i, num_classes)
             with torch.no_grad():
-                expected = reference(x, t).numpy()
-            got = session.run(["eps"], {"x": x.numpy(), "t": t.numpy()})[0]
+                expected = reference(*inputs).numpy()
+            names = GRAPH_INPUTS[: len(inputs)]
+            feeds = {name: value.numpy() for name, value in zip(names, inputs, strict=True)}
+            got = session.run(["eps"], feeds)[0]
             figures.append(Parity(batch, max_relative_error(got, expected)))
     except onnxruntime_errors() as exc:
         raise ExportError(

@@ -1,5 +1,6 @@
 """``model.json``, what an export's .onnx needs beside it: the grid, the noise schedule, the
-offsets' scale and provenance, as md export writes them, read strictly (docs/deploy.md)."""
+offsets' scale, the families and provenance, as md export writes them, read strictly
+(docs/deploy.md)."""
 
 from __future__ import annotations
 
@@ -20,6 +21,9 @@ from mdcore.records.manifest import sha256_of
 FORMAT_VERSION = 1
 #: model.json's fields that the runtime computes with; its ``fields_sha256`` covers them
 RUNTIME_FIELDS = ("format_version", "grid", "deform_scale", "schedule", "sha256")
+#: those of them that md export writes only where they apply (``families``: a model of
+#: families), covered where present, so that an unconditional export's digest is as it was
+OPTIONAL_RUNTIME_FIELDS = ("families",)
 
 
 class ModelFileError(MdError):
@@ -65,7 +69,8 @@ class ParityFigure(StrictConfig):
 class ModelJson(StrictConfig):
     """``model.json`` beside an export's .onnx, as md export writes it (docs/deploy.md):
     what the runtime needs besides the network. ``fields_sha256`` is absent from exports
-    written before it was added; they load without that check."""
+    written before it was added; they load without that check. ``families`` (label i is
+    ``families[i]``, the graph's ``label`` input) is absent from an unconditional export."""
 
     KIND: ClassVar[str] = "model.json"
     DOCS: ClassVar[str] = "docs/deploy.md"
@@ -83,17 +88,22 @@ class ModelJson(StrictConfig):
     sha256: str
     parity: tuple[ParityFigure, ...]
     fields_sha256: str | None = None
+    families: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.deform_scale) and self.deform_scale > 0):
             raise FieldError("deform_scale", self.deform_scale, "must be a number above 0")
+        # a repeated name would leave one of its labels unreachable
+        if "" in self.families or len(set(self.families)) != len(self.families):
+            raise FieldError("families", list(self.families), "must be distinct, non-empty names")
 
 
 def fields_sha256(values: Mapping[str, Any]) -> str:
-    """sha256 of the :data:`RUNTIME_FIELDS` of model.json's ``values`` (as JSON gives them)
-    in canonical JSON (sorted keys, no spaces): what md export stores as ``fields_sha256``, so
-    that an edited grid, deform scale, schedule or sha256 is noticed."""
-    picked = {key: values[key] for key in RUNTIME_FIELDS}
+    """sha256 of the :data:`RUNTIME_FIELDS` (and the :data:`OPTIONAL_RUNTIME_FIELDS` it holds)
+    of model.json's ``values`` (as JSON gives them) in canonical JSON (sorted keys, no spaces):
+    what md export stores as ``fields_sha256``, so that an edited grid, deform scale,
+    schedule, sha256 or list of families is noticed."""
+    picked = {key: values[key] for key in (*RUNTIME_FIELDS, *_optional_fields(values))}
     text = json.dumps(picked, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
     return hashlib.sha256(text.encode("ascii")).hexdigest()
 
@@ -128,8 +138,9 @@ def read_model_json(onnx_path: Path) -> ModelJson:
     except MdError as exc:  # a key, a type, a value (the schedule's own checks included)
         raise ModelFileError(f"{meta_path}: {exc}; re-export the model with md export") from None
     if meta.fields_sha256 is not None and meta.fields_sha256 != fields_sha256(values):
+        *named, last = [*RUNTIME_FIELDS[1:], *_optional_fields(values)]
         raise ModelFileError(
-            f"{meta_path}: its grid, deform_scale, schedule or sha256 are not what md export "
+            f"{meta_path}: its {', '.join(named)} or {last} are not what md export "
             "wrote (fields_sha256 does not match them); restore the file, or re-export the model"
         )
     actual = sha256_of(onnx_path)
@@ -139,3 +150,8 @@ def read_model_json(onnx_path: Path) -> ModelJson:
             f"({meta.sha256[:12]}...); the model file was changed or belongs to another export"
         )
     return meta
+
+
+def _optional_fields(values: Mapping[str, Any]) -> list[str]:
+    """The :data:`OPTIONAL_RUNTIME_FIELDS` that model.json's ``values`` hold."""
+    return [key for key in OPTIONAL_RUNTIME_FIELDS if key in values]

@@ -88,12 +88,15 @@ def provider_config(name: str, threads: int | None) -> tuple[str, dict[str, str]
     return PROVIDERS[name], {}
 
 
-def choose(sha256: str, threads: int | None, make_session: Any, num_verts: int) -> str:
+def choose(
+    sha256: str, threads: int | None, make_session: Any, num_verts: int, num_classes: int = 0
+) -> str:
     """``auto``'s provider for the model file of ``sha256``: ``cpu`` when nothing else is
     installed, else the fastest correct :class:`Trial`, from the cache or tried now.
 
     :param make_session: ``(provider name) -> session``, the runtime's own session factory.
     :param num_verts: V of the model's grid, for the trial's input x [1, V, 4].
+    :param num_classes: the model's families (its graph's ``label`` input); 0: none.
     """
     names = installed()
     if names == ["cpu"]:
@@ -104,19 +107,24 @@ def choose(sha256: str, threads: int | None, make_session: Any, num_verts: int) 
     cache = _read_cache()
     trials = _cached_trials(cache.get(key))
     if {trial.provider for trial in trials} != set(names):
-        trials = run_trials(names, make_session, num_verts)
+        trials = run_trials(names, make_session, num_verts, num_classes)
         cache[key] = [asdict(trial) for trial in trials]
         _write_cache(cache)
     return min((trial for trial in trials if trial.correct), key=lambda t: t.ms).provider
 
 
-def run_trials(names: list[str], make_session: Any, num_verts: int) -> list[Trial]:
-    """Each provider of ``names`` (``cpu`` first, the reference) on one seeded batch-1 call."""
+def run_trials(
+    names: list[str], make_session: Any, num_verts: int, num_classes: int = 0
+) -> list[Trial]:
+    """Each provider of ``names`` (``cpu`` first, the reference) on one seeded batch-1 call,
+    of the first family for a model of ``num_classes`` families."""
     rng = np.random.default_rng(0)
     feeds = {
         "x": rng.standard_normal((1, num_verts, 4)).astype(np.float32),
         "t": np.array([500], dtype=np.int64),
     }
+    if num_classes:
+        feeds["label"] = np.array([0], dtype=np.int64)
     reference = None
     trials = []
     for name in names:

@@ -13,10 +13,13 @@ Embedding it::
     pipeline = OnnxModel.load("model.onnx", threads=4).pipeline(SampleConfig(steps=50))
     samples = list(pipeline.generate(range(4)))  # sample i from seed i; .mesh, .x (numpy)
     write_meshes(samples, "out")  # out/sample_0000.obj ...
+    # a model of families (model.json's "families"): pipeline.generate(seeds, family="chair"),
+    # guided by SampleConfig(guidance=...)
 
 What it checks (docs/deploy.md): at load, model.json against its schema, its own
 ``fields_sha256`` and the .onnx's sha256, and the graph's declared inputs against model.json's
-grid; at every call, the network's output for its shape and for NaN or infinite values.
+grid and families; at every call, the network's output for its shape and for NaN or infinite
+values.
 """
 
 from __future__ import annotations
@@ -90,15 +93,22 @@ def onnxruntime_errors() -> tuple[type[Exception], ...]:
     return tuple(getattr(state, name) for name in names if hasattr(state, name))
 
 
-def check_graph(session: Any, onnx_path: Path, grid: ExportedGrid, num_verts: int) -> None:
+def check_graph(
+    session: Any,
+    onnx_path: Path,
+    grid: ExportedGrid,
+    num_verts: int,
+    families: Sequence[str] = (),
+) -> None:
     """The graph's declared inputs and output against md's contract (x [B, V, 4] float32,
-    t [B] int64 -> eps float32) and V against model.json's grid of ``num_verts`` vertices.
+    t [B] int64, and label [B] int64 where model.json names ``families`` -> eps float32) and
+    V against model.json's grid of ``num_verts`` vertices.
 
     :raises ModelFileError: one line naming both files and, for V, both counts."""
     inputs = {arg.name: arg for arg in session.get_inputs()}
     outputs = {arg.name: arg for arg in session.get_outputs()}
     x, t, eps = inputs.get("x"), inputs.get("t"), outputs.get("eps")
-    if x is None or t is None or eps is None or len(inputs) != 2:
+    if x is None or t is None or eps is None or not set(inputs) <= {"x", "t", "label"}:
         raise ModelFileError(
             f"{onnx_path}: not an md denoiser: it takes {', '.join(inputs)} and returns "
             f"{', '.join(outputs)}, where md's takes x and t and returns eps; export it with "
@@ -112,6 +122,7 @@ def check_graph(session: Any, onnx_path: Path, grid: ExportedGrid, num_verts: in
             f"{t.shape}, where md's takes x float32 [B, V, 4] and t int64 [B]; export it with "
             "md export"
         )
+    _check_label_input(inputs.get("label"), onnx_path, families)
     declared = _fixed(x.shape[1])
     if declared is not None and declared != num_verts:
         raise ModelFileError(
@@ -119,6 +130,33 @@ def check_graph(session: Any, onnx_path: Path, grid: ExportedGrid, num_verts: in
             f"{onnx_path.with_suffix('.json')} says grid {grid.key}, which has {num_verts:,}; "
             "the two files come from different exports: copy the .onnx and .json of one export "
             "together, or export the run again"
+        )
+
+
+def _check_label_input(label: Any, onnx_path: Path, families: Sequence[str]) -> None:
+    """The graph's ``label`` input (None: it has none) against model.json's ``families``: a
+    model of families has one, int64 [B]; an unconditional model has none.
+
+    :raises ModelFileError: one line naming both files."""
+    meta_path = onnx_path.with_suffix(".json")
+    together = (
+        "the two files come from different exports: copy the .onnx and .json of one export "
+        "together, or export the run again"
+    )
+    if label is None and families:
+        raise ModelFileError(
+            f"{meta_path} names the families {', '.join(families)}, but {onnx_path} takes no "
+            f"label; {together}"
+        )
+    if label is not None and not families:
+        raise ModelFileError(
+            f"{onnx_path} takes a label (a model of families), but {meta_path} names no "
+            f"families; {together}"
+        )
+    if label is not None and (label.type != "tensor(int64)" or len(label.shape) != 1):
+        raise ModelFileError(
+            f"{onnx_path}: not an md denoiser: it takes label {label.type} {label.shape}, where "
+            "md's takes label int64 [B]; export it with md export"
         )
 
 
@@ -176,7 +214,7 @@ class OnnxModel:
         # one session per provider, kept: a trial's is the model's (OpenVINO compiles the
         # graph for seconds when a session is made)
         sessions = {"cpu": _session(path, threads, "cpu")}
-        check_graph(sessions["cpu"], path, meta.grid, num_verts)
+        check_graph(sessions["cpu"], path, meta.grid, num_verts, meta.families)
 
         def make_session(name: str) -> Any:
             if name not in sessions:
@@ -184,14 +222,24 @@ class OnnxModel:
             return sessions[name]
 
         if provider == "auto":
-            provider = choose(meta.sha256, threads, make_session, num_verts)
+            provider = choose(meta.sha256, threads, make_session, num_verts, len(meta.families))
         grid = factory(resolution=meta.grid.resolution)
         return cls(path, make_session(provider), meta, grid, meta.schedule, registry, provider)
 
-    def __call__(self, x: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """The denoiser: x [B, V, 4] float32, t [B] int64 -> eps [B, V, 4] float32.
+    @property
+    def families(self) -> tuple[str, ...]:
+        """The families of the model, in label order (model.json's); empty: unconditional."""
+        return self.meta.families
 
-        :raises InputError: x or t of another shape.
+    def __call__(self, x: np.ndarray, t: np.ndarray, label: np.ndarray | None = None) -> np.ndarray:
+        """The denoiser: x [B, V, 4] float32, t [B] int64, label [B] int64 -> eps [B, V, 4]
+        float32.
+
+        :param label: for a model of families, each row's family (an index into
+            :attr:`families`) or ``len(families)``, no family; None: no family for all. An
+            unconditional model takes none.
+        :raises InputError: x, t or label of another shape, a label out of range, or a label
+            for an unconditional model.
         :raises ModelOutputError: eps is not [B, V, 4] or holds NaN or infinite values."""
         x, t = np.asarray(x), np.asarray(t)
         expected = (self.grid.num_verts, 4)
@@ -201,8 +249,15 @@ class OnnxModel:
                 f"and t {list(t.shape)}"
             )
         x, t = np.ascontiguousarray(x, dtype=np.float32), t.astype(np.int64)
+        feeds = {"x": x, "t": t}
+        if self.families:
+            feeds["label"] = self._labels(label, len(x))
+        elif label is not None:
+            raise InputError(
+                "this model was trained without families, so it takes no label; call it without one"
+            )
         try:
-            eps = self.session.run(["eps"], {"x": x, "t": t})[0]
+            eps = self.session.run(["eps"], feeds)[0]
         except onnxruntime_errors() as exc:
             raise ModelFileError(
                 f"{self.path}: onnxruntime cannot run it on x {list(x.shape)} "
@@ -210,6 +265,25 @@ class OnnxModel:
             ) from None
         check_output(self.path, eps, x.shape, t)
         return eps
+
+    def _labels(self, label: np.ndarray | None, batch: int) -> np.ndarray:
+        """The graph's ``label`` [batch] int64 of a call's ``label`` (None: no family).
+
+        :raises InputError: not [batch], or a label outside 0..len(families)."""
+        none = len(self.families)
+        if label is None:
+            return np.full(batch, none, dtype=np.int64)
+        label = np.asarray(label)
+        if label.shape != (batch,):
+            raise InputError(
+                f"label must hold one family per sample, [{batch}]; got {list(label.shape)}"
+            )
+        if not np.issubdtype(label.dtype, np.integer) or ((label < 0) | (label > none)).any():
+            raise InputError(
+                f"label {label.tolist()}: the model's labels are 0..{none - 1} (its families "
+                f"{', '.join(self.families)}) and {none} (no family)"
+            )
+        return label.astype(np.int64)
 
     def asarray(self, values: np.ndarray) -> np.ndarray:
         return values
@@ -219,8 +293,8 @@ class OnnxModel:
 
     def pipeline(self, config: SampleConfig | None = None) -> Pipeline:
         """The generation pipeline of this export: the sampler ``config`` names (``auto``:
-        the registered samplers' first choice) and marching tets in numpy, on the CPU. A
-        refused network output names the sampler step it came at."""
+        the registered samplers' first choice) and marching tets in numpy, on the CPU, with
+        the model's families. A refused network output names the sampler step it came at."""
         config = config or SampleConfig()
         name = self.registry.pick("sampler", config.sampler, "cpu")
         factory = self.registry.get("sampler", name)
@@ -233,6 +307,7 @@ class OnnxModel:
             deform_scale=self.meta.deform_scale,
             config=dataclasses.replace(config, sampler=name),
             about={"run": str(self.path), "step": self.meta.step},
+            families=self.families,
         )
 
 
@@ -281,9 +356,9 @@ class _StepNaming:
     model: OnnxModel
     sampler: Sampler
 
-    def __call__(self, x: np.ndarray, t: np.ndarray) -> np.ndarray:
+    def __call__(self, x: np.ndarray, t: np.ndarray, label: np.ndarray | None = None) -> np.ndarray:
         try:
-            return self.model(x, t)
+            return self.model(x, t, label)
         except ModelOutputError as exc:
             raise exc.at_step(self.sampler.timesteps.tolist()) from None
 
@@ -355,6 +430,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--seed", type=_seed, default=0, help="sample i starts from seed SEED + i (default: 0)"
     )
     parser.add_argument(
+        "--family",
+        default=None,
+        metavar="NAME",
+        help="generate this family of a model trained on several (model.json's families; "
+        "default: none, the unconditional model)",
+    )
+    parser.add_argument(
+        "--guidance",
+        type=float,
+        metavar="W",
+        default=defaults.guidance,
+        help="classifier-free guidance of --family: 0 the unconditional model, 1 the family's, "
+        "more pushes further toward it, at twice the network work "
+        f"(default: {defaults.guidance:g})",
+    )
+    parser.add_argument(
         "--batch",
         type=_positive,
         default=defaults.batch,
@@ -405,12 +496,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             batch=args.batch,
             refine=args.refine,
             cleanup=defaults.cleanup if not args.raw else None,
+            guidance=args.guidance,
         )
         model = OnnxModel.load(args.model, threads=args.threads, provider=args.provider)
         pipeline = model.pipeline(config)
+        pipeline.check_family(args.family)  # before the bar
         with tqdm(total=pipeline.total_steps(args.n), desc="sample", unit="step") as bar:
             # each mesh written as its batch finishes: nothing held grows with --n
-            samples = pipeline.generate(range(args.seed, args.seed + args.n), on_step=bar.update)
+            seeds = range(args.seed, args.seed + args.n)
+            samples = pipeline.generate(seeds, family=args.family, on_step=bar.update)
             written = write_meshes(samples, args.out, args.format)
     except FieldError as exc:
         flag = "--" + exc.field.replace("_", "-")

@@ -31,11 +31,12 @@ class FakeProvider:
 
     def __init__(self, session, mode: str) -> None:
         self.session, self.mode, self.kept = session, mode, {}
-        self.calls = 0
+        self.calls, self.fed = 0, []
 
     def run(self, names, feeds):
         self.calls += 1
-        key = feeds["x"].tobytes() + feeds["t"].tobytes()
+        self.fed = sorted(feeds)
+        key = b"".join(feeds[name].tobytes() for name in self.fed)
         if key not in self.kept:
             self.kept[key] = self.session.run(names, feeds)
         (eps,) = self.kept[key]
@@ -92,6 +93,17 @@ def test_auto_takes_a_faster_provider_that_computes_the_same(exported, fake_open
     assert key.startswith(exported.meta["sha256"])
     assert [t["provider"] for t in trials] == ["cpu", "openvino"]
     assert trials[1]["max_rel_error"] == 0.0 and trials[1]["ms"] < trials[0]["ms"]
+
+
+@pytest.mark.parametrize("family_run", ["unet3d"], indirect=True)
+def test_the_trials_feed_the_label_of_a_model_of_families(exported_families, fake_openvino):
+    # the CPU provider's trial, the reference, raises on a missing input: it ran
+    model = OnnxModel.load(exported_families.onnx)
+    assert model.provider == "openvino"
+    (trial,) = fake_openvino["openvino"]
+    assert trial.fed == ["label", "t", "x"] and trial.calls == 1 + providers.TRIAL_CALLS
+    (trials,) = json.loads(providers.cache_path().read_text()).values()
+    assert trials[1]["max_rel_error"] == 0.0
 
 
 @pytest.mark.parametrize("mode", ["nan", "off"])

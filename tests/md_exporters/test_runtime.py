@@ -153,7 +153,7 @@ def test_bad_model_file_is_one_error_line(exported, tmp_path, make, message):
 
 def test_bad_out_or_sampler_is_one_line_before_any_sampling(exported, tmp_path, monkeypatch):
     calls = []
-    monkeypatch.setattr(OnnxModel, "__call__", lambda self, x, t: calls.append(t))
+    monkeypatch.setattr(OnnxModel, "__call__", lambda self, x, t, label=None: calls.append(t))
     (tmp_path / "file").write_text("")
     cases = [
         (["--out", str(tmp_path / "file")], f"Error: --out {tmp_path / 'file'} is a file"),

@@ -209,6 +209,7 @@ BAD_FIELDS = {
     "step": ("8", 'step is "8", expected an integer'),
     "parity": ([{"batch": 1}], "missing max_rel_error"),
     "extra": (1, "unknown model.json key(s) extra"),
+    "families": (["chair", "chair"], "families=['chair', 'chair']: must be distinct, non-empty"),
 }
 
 

@@ -43,6 +43,25 @@ def test_sample_from_an_export_writes_what_a_run_would(exported, tmp_path):
         assert len(mesh.faces) == line["faces"] > 0
 
 
+@pytest.mark.parametrize("family_run", ["unet3d"], indirect=True)
+def test_sample_from_an_export_of_families_records_the_family(exported_families, tmp_path):
+    args = ["--n", "2", "--steps", "3", "--sampler", "ddim", "--device", "cpu"]
+    args += ["--family", "blob", "--guidance", "2"]
+    result = md_sample(str(exported_families.onnx), "--out", str(tmp_path), *args)
+    assert result.exit_code == 0, result.output
+    lines = [json.loads(line) for line in (tmp_path / "samples.jsonl").read_text().splitlines()]
+    assert [(line["family"], line["guidance"]) for line in lines] == [("blob", 2.0)] * 2
+    config = SampleConfig(sampler="ddim", steps=3, guidance=2.0)
+    states = OnnxModel.load(exported_families.onnx).pipeline(config).states([0, 1], family="blob")
+    unconditional = SampleConfig(sampler="ddim", steps=3)
+    unguided = OnnxModel.load(exported_families.onnx).pipeline(unconditional).states([0, 1])
+    for line, state in zip(lines, states, strict=True):
+        record = load_record(tmp_path / line["record"])
+        np.testing.assert_array_equal(record.sdf.numpy(), state[:, 0])
+        np.testing.assert_allclose(record.deform.float().numpy(), state[:, 1:], atol=1e-3)
+    assert np.abs(states - unguided)[..., 1:].max() > 2e-3  # the family counted, past atol
+
+
 @pytest.mark.parametrize("option", [["--precision", "bf16"], ["--no-ema"], ["--compile"]])
 def test_options_an_export_fixed_are_refused(exported, tmp_path, option):
     result = md_sample(str(exported.onnx), "--out", str(tmp_path), "--n", "1", *option)
