@@ -14,6 +14,9 @@ from md_cli.progress import shape_bar
 #: mdcore.eval.emd.EMD_METHODS, spelt out: that module imports torch, which md --help need not
 #: wait for (a test keeps the two equal)
 EMD_METHODS = ("approx", "exact")
+#: the log md sample writes beside a sample set's meshes: one line per sample, its mesh file
+#: and family among the keys
+SAMPLE_LOG = "samples.jsonl"
 
 
 @click.command("eval")
@@ -65,6 +68,11 @@ EMD_METHODS = ("approx", "exact")
     help="A second set of real shapes (held out, as many as GEN) scored against REF alike: "
     "what a model that reproduced its data would reach.",
 )
+@click.option(
+    "--family",
+    help="Score only GEN's samples of this family: those its samples.jsonl (any under GEN) "
+    "lists with it, as md sample --family writes them.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the metrics and settings as JSON.")
 @device_option
 @click.option(
@@ -83,6 +91,7 @@ def command(
     draws: int,
     replicates: int,
     oracle: Path | None,
+    family: str | None,
     as_json: bool,
     device,
     seed: int,
@@ -103,6 +112,11 @@ def command(
     to longest side 1, then a mesh is sampled by area and a cloud subsampled to --points.
     The same --seed draws the points of all folders.
 
+    GEN made from a model of several families (md sample --family, one folder each) is
+    scored whole unless --family NAME picks the samples that samples.jsonl lists with that
+    family; md eval says when GEN mixes families. REF (and --oracle) should then hold that
+    family's shapes alone.
+
     100 + 100 shapes at the defaults took 5.5 minutes on a busy 2-core CPU (docs/eval.md),
     the Chamfer distances at 2048 points most of it: fewer --points or --draws, or --device
     cuda, go faster; --oracle adds about as much again.
@@ -113,10 +127,11 @@ def command(
       md eval samples chairs-test --oracle chairs-oracle
       md eval samples chairs-test --device cuda --json > metrics.json
       md eval samples chairs-test --points 512 --draws 1 --bootstrap 200
+      md eval demo-out tables-test --family table
     """
     from mdcore.eval.shapes import find_shapes
 
-    sets = {"gen": find_shapes(gen), "ref": find_shapes(ref)}
+    sets = {"gen": _gen_shapes(gen, family), "ref": find_shapes(ref)}
     if oracle is not None:
         sets["oracle"] = find_shapes(oracle)
         _warn_of_sizes(len(sets["oracle"]), len(sets["gen"]))
@@ -134,12 +149,73 @@ def command(
         "bootstrap": replicates,
         "seed": seed,
         "level": 0.95,
+        **({} if family is None else {"family": family}),  # a set of no family: as before
     }
     sizes = {name: len(paths) for name, paths in sets.items()}
     if as_json:
         click.echo(json.dumps(_as_json(settings, sizes, intervals, valid), indent=2))
         return
     _print_table(settings, sizes, intervals, valid)
+
+
+def _gen_shapes(gen: Path, family: str | None) -> list[Path]:
+    """GEN's shape files: all of them, or those of ``family``. Without ``family``, says (on
+    stderr) when GEN's samples are of several families.
+
+    :raises FieldError: ``family`` for a GEN without a samples.jsonl, or that no sample of
+        GEN is of."""
+    from mdcore.errors import FieldError
+    from mdcore.eval.shapes import find_shapes
+
+    shapes = find_shapes(gen)
+    logged = _sample_families(gen)
+    if family is not None and logged is None:
+        raise FieldError(
+            "family",
+            family,
+            f"{gen} holds no {SAMPLE_LOG}, so its shapes have no family; give the folder md "
+            "sample --family wrote, or drop --family",
+        )
+    families = logged or {}
+    held = {families[path] for path in shapes if path in families}
+    if family is None:
+        if len(held) > 1:
+            click.echo(
+                f"Note: {gen} mixes the families {_names(held)}; --family NAME scores one alone",
+                err=True,
+            )
+        return shapes
+    if family not in held:
+        named = held - {None}
+        holds = f"it holds {_names(held)}" if named else "none of its samples has one"
+        raise FieldError("family", family, f"no sample of {gen} is of this family; {holds}")
+    return [path for path in shapes if families.get(path) == family]
+
+
+def _sample_families(gen: Path) -> dict[Path, str | None] | None:
+    """The family of each mesh file that a samples.jsonl under ``gen`` lists (None: a sample
+    of no family); None when ``gen`` holds no samples.jsonl."""
+    from mdcore.records.manifest import json_object
+
+    logs = sorted(gen.rglob(SAMPLE_LOG))
+    if not logs:
+        return None
+    found: dict[Path, str | None] = {}
+    for log in logs:
+        for text in log.read_text(encoding="utf-8", errors="replace").splitlines():
+            line = json_object(text) or {}  # a line cut by a kill lists no file
+            if isinstance(line.get("mesh"), str):
+                family = line.get("family")
+                found[log.parent / line["mesh"]] = family if isinstance(family, str) else None
+    return found
+
+
+def _names(held: set[str | None]) -> str:
+    """``chair, table``; samples of no family (an unconditional model's) as ``(none)``."""
+    names = sorted(name for name in held if name is not None)
+    if None in held:
+        names.append("(none)")
+    return ", ".join(names)
 
 
 def _warn_of_sizes(oracle: int, gen: int) -> None:
@@ -240,8 +316,9 @@ def _print_table(settings: dict, sizes: dict, intervals: dict, valid) -> None:
     from mdcore.eval.generative import SCALES
 
     oracle = f" (oracle: {sizes['oracle']})" if "oracle" in sizes else ""
+    family = f" (family {settings['family']})" if "family" in settings else ""
     click.echo(
-        f"{sizes['gen']} generated vs {sizes['ref']} reference shapes{oracle}, "
+        f"{sizes['gen']} generated{family} vs {sizes['ref']} reference shapes{oracle}, "
         f"{settings['points']} points each (EMD: {settings['emd_points']} of them, "
         f"{settings['emd']}), {settings['draws']} draws, {settings['bootstrap']} bootstrap "
         f"replicates, seed {settings['seed']}"

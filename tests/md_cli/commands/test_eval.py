@@ -255,3 +255,117 @@ def test_garbage_named_as_a_mesh_or_cloud_is_one_line_naming_the_file(md, mesh_f
         errors = _error_lines(md("eval", folder, ref, "--points", "64"))
         assert len(errors) == 1 and errors[0].startswith(f"Error: {folder / name}: {problem}")
         assert "charset_normalizer" not in errors[0] and "pickle" not in errors[0]
+
+
+def _log(folder, families: dict[str, str | None]) -> None:
+    """``folder/samples.jsonl`` as md sample writes it: a line per mesh file, with its family
+    (None: a line without one, as an unconditional model's)."""
+    lines = []
+    for index, (mesh, family) in enumerate(families.items()):
+        line = {"index": index, "mesh": mesh, "seed": index}
+        lines.append(line if family is None else {**line, "family": family, "guidance": 1.0})
+    (folder / "samples.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+
+
+@pytest.fixture
+def mixed_set(mesh_folders, tmp_path):
+    """GEN of the mesh folders holding, in one samples.jsonl, three boxes of family "chair",
+    two balls of "table" and a ball of no family; and a folder of the boxes alone."""
+    gen, ref = mesh_folders
+    families = {f"box_{i}.obj": "chair" for i in range(3)}
+    for i, family in enumerate(("table", "table", None)):
+        ball = trimesh.creation.icosphere(1).apply_scale((0.6 + 0.2 * i, 1.0, 1.0))
+        save_mesh(ball, gen / f"ball_{i}.ply")
+        families[f"ball_{i}.ply"] = family
+    _log(gen, families)
+    chairs = tmp_path / "chairs"
+    chairs.mkdir()
+    for i in range(3):
+        (chairs / f"box_{i}.obj").write_bytes((gen / f"box_{i}.obj").read_bytes())
+    return gen, ref, chairs
+
+
+def test_family_scores_its_samples_as_a_folder_of_them_alone(md, mixed_set):
+    gen, ref, chairs = mixed_set
+    picked = md("eval", gen, ref, *QUICK, "--family", "chair", "--json")
+    assert picked.exit_code == 0, picked.output
+    alone = json.loads(md("eval", chairs, ref, *QUICK, "--json").stdout)
+    out = json.loads(picked.stdout)
+    assert out["settings"] == {**alone["settings"], "family": "chair"}
+    assert out["shapes"] == alone["shapes"] == {"gen": 3, "ref": 4, "oracle": None}
+    assert out["metrics"] == alone["metrics"] and out["valid"] == alone["valid"]
+    whole = json.loads(md("eval", gen, ref, *QUICK, "--json").stdout)
+    assert whole["metrics"] != out["metrics"]  # the balls moved the whole set's numbers
+    table = md("eval", gen, ref, *QUICK, "--family", "table").stdout.splitlines()
+    assert table[0].startswith("2 generated (family table) vs 4 reference shapes, ")
+
+
+def test_a_set_of_several_families_is_scored_whole_with_a_note(md, mixed_set, tmp_path):
+    gen, ref, _ = mixed_set
+    result = md("eval", gen, ref, *QUICK, "--json")
+    assert result.exit_code == 0, result.output
+    assert (
+        f"Note: {gen} mixes the families chair, table, (none); --family NAME scores one alone"
+    ) in result.stderr.splitlines()
+    (gen / "samples.jsonl").unlink()  # the same files as a folder of no sample set
+    plain = md("eval", gen, ref, *QUICK, "--json")
+    assert plain.stdout == result.stdout and "Note" not in plain.stderr
+
+
+def test_a_set_of_one_family_has_no_note(md, mixed_set):
+    _, ref, chairs = mixed_set
+    _log(chairs, {f"box_{i}.obj": "chair" for i in range(3)})
+    result = md("eval", chairs, ref, *QUICK, "--json")
+    assert result.exit_code == 0 and "Note" not in result.stderr
+    assert "family" not in json.loads(result.stdout)["settings"]
+
+
+def test_family_reads_each_sample_set_under_gen(md, mixed_set, tmp_path):
+    """md demo's layout: a sample set per family, OUT/chair and OUT/table."""
+    gen, ref, chairs = mixed_set
+    nested = tmp_path / "nested"
+    nested.mkdir()
+    chairs.rename(nested / "chair")
+    _log(nested / "chair", {f"box_{i}.obj": "chair" for i in range(3)})
+    (nested / "table").mkdir()
+    save_mesh(trimesh.creation.icosphere(1), nested / "table" / "ball.ply")
+    _log(nested / "table", {"ball.ply": "table"})
+    picked = md("eval", nested, ref, *QUICK, "--family", "chair", "--json")
+    assert picked.exit_code == 0, picked.output
+    alone = md("eval", nested / "chair", ref, *QUICK, "--json")
+    assert json.loads(picked.stdout)["metrics"] == json.loads(alone.stdout)["metrics"]
+    assert "mixes the families chair, table;" in md("eval", nested, ref, *QUICK).stderr
+
+
+def test_an_unknown_family_is_one_line_naming_the_families_the_set_holds(md, mixed_set):
+    gen, ref, _ = mixed_set
+    result = md("eval", gen, ref, "--family", "sofa")
+    assert (
+        _error_lines(result)
+        == result.output.splitlines()
+        == [
+            f"Error: --family sofa: no sample of {gen} is of this family; it holds chair, "
+            "table, (none)"
+        ]
+    )
+
+
+def test_family_of_a_set_of_no_family_is_one_line(md, mesh_folders):
+    gen, ref = mesh_folders  # samples.jsonl lists no mesh
+    result = md("eval", gen, ref, "--family", "chair")
+    assert _error_lines(result) == [
+        f"Error: --family chair: no sample of {gen} is of this family; none of its samples has one"
+    ]
+
+
+def test_family_of_a_folder_without_samples_jsonl_is_one_line(md, mesh_folders):
+    _, ref = mesh_folders
+    result = md("eval", ref, ref, "--family", "chair")
+    assert (
+        _error_lines(result)
+        == result.output.splitlines()
+        == [
+            f"Error: --family chair: {ref} holds no samples.jsonl, so its shapes have no family; "
+            "give the folder md sample --family wrote, or drop --family"
+        ]
+    )
