@@ -160,3 +160,59 @@ def test_sizes_beyond_what_md_can_hold_are_one_line_before_any_work(cli, tmp_pat
     for fits in (("--size", "4096"), ("--n", "734")):
         result = CliRunner().invoke(cli, [*given, *fits])
         assert result.exit_code == 1 and fits[0] not in result.output, result.output
+
+
+# what the view determines, checked against the files the view was written to -------------
+
+
+def written_view(out):
+    """The view md complete wrote (OUT/depth.npy of OUT/camera.json) and the grid of its
+    records."""
+    from mdcore import get
+    from mdcore.fit.depth_view import load_depth
+    from mdcore.records.record import load_record
+
+    record = load_record(out / "one_view.safetensors")
+    grid = get("grid", record.grid)(resolution=record.resolution)
+    return load_depth(out / "depth.npy", ViewCamera.load(out / "camera.json")), grid
+
+
+def test_the_known_vertices_are_the_free_space_and_the_surface_shell_the_view_sees(from_mesh):
+    """known.npy, the vertices every completion holds at the fit's values, are those in front
+    of the depth the view saw or within TOLERANCE_STEPS lattice steps behind it; the rest
+    (occluded, or off the image) are generated. Both kinds are present, so an inverted or
+    emptied mask fails."""
+    from mdcore.diffusion.completion import TOLERANCE_STEPS
+    from mdcore.fit.depth_view import behind_surface
+
+    out, _ = from_mesh
+    view, grid = written_view(out)
+    behind = behind_surface(view, torch.from_numpy(grid.verts)).numpy()
+    known = np.load(out / "known.npy")
+    in_front, shell = behind < 0, (behind >= 0) & (behind <= TOLERANCE_STEPS * grid.spacing)
+    assert in_front.sum() > 10 and shell.sum() > 5 and (~(in_front | shell)).sum() > 10
+    np.testing.assert_array_equal(known, in_front | shell)
+
+
+def test_the_completions_reproduce_the_depth_the_view_saw(from_mesh):
+    """Rendered from camera.json with md's renderer, every completion covers the pixels the
+    view saw a surface at, at the depth depth.npy holds, within a quarter of a lattice step
+    (median over the pixels): the seen surface runs between held vertices. A completion
+    that generated the seen surface instead (the mask inverted) misses it by more than a
+    step (measured: median 0.21 against 0.023 here, the lattice step being 0.14)."""
+    from md_cli import components
+    from mdcore.fit.depth_view import render_view
+    from mdcore.geometry.mesh_io import load_mesh
+
+    out, _ = from_mesh
+    view, grid = written_view(out)
+    seen = view.mask.numpy()
+    renderer = components.renderer("auto", "cpu")
+    lines = [json.loads(line) for line in (out / "complete.jsonl").read_text().splitlines()]
+    for line in lines[1:]:
+        mesh = load_mesh(out / line["mesh"], normalize=False)
+        rendered = render_view(mesh, view.camera, renderer)
+        both = seen & rendered.mask.numpy()
+        assert both.sum() >= 0.9 * seen.sum(), line["name"]
+        error = np.abs(rendered.depth.numpy() - view.depth.numpy())[both]
+        assert np.median(error) <= grid.spacing / 4, (line["name"], np.median(error))

@@ -369,3 +369,77 @@ def test_family_of_a_folder_without_samples_jsonl_is_one_line(md, mesh_folders):
             "give the folder md sample --family wrote, or drop --family"
         ]
     )
+
+
+# scale and translation: every shape is scored at longest side 1 about its box's centre ------
+
+#: a uniform scale and a shift far beyond the grid, and a second pair for REF's copy
+BIG, FAR = 2.7, (3.0, -1.0, 0.5)
+SMALL, NEAR = 0.3, (-0.2, 0.1, 0.05)
+
+
+def _moved_copy(folder, copy, scale: float, shift) -> None:
+    """Every shape file of ``folder`` under the same name in ``copy``, its coordinates
+    multiplied by ``scale`` and moved by ``shift`` (meshes keep their faces)."""
+    copy.mkdir()
+    for path in sorted(folder.iterdir()):
+        if path.suffix == ".npy":
+            np.save(copy / path.name, np.load(path) * scale + np.asarray(shift))
+        elif path.suffix in (".obj", ".ply", ".glb"):
+            mesh = trimesh.load(path, force="mesh", process=False)
+            save_mesh(mesh.apply_scale(scale).apply_translation(shift), copy / path.name)
+
+
+@pytest.fixture
+def cloud_folders(tmp_path):
+    """Three Gaussian clouds, squashed alike, and three of other widths as references."""
+    rng = np.random.default_rng(7)
+    gen, ref = tmp_path / "cgen", tmp_path / "cref"
+    for folder, widths in ((gen, (1.0, 0.5, 0.3)), (ref, (1.0, 0.8, 0.8))):
+        folder.mkdir()
+        for i in range(3):
+            np.save(folder / f"{i}.npy", rng.normal(size=(100, 3)) * widths)
+    return gen, ref
+
+
+#: the fixture of each kind of shape set
+FOLDERS = {"meshes": "mesh_folders", "clouds": "cloud_folders"}
+
+
+@pytest.mark.parametrize("kind", list(FOLDERS))
+def test_scaled_and_moved_copies_of_both_sets_score_the_same(md, kind, request, tmp_path):
+    """md eval normalises each shape to longest side 1 about its box's centre, so a set
+    blown up 2.7x and moved far outside the grid, scored against references shrunk to 0.3x,
+    gives the metrics of the originals (the points differ by float rounding alone)."""
+    gen, ref = request.getfixturevalue(FOLDERS[kind])
+    big, small = tmp_path / "big", tmp_path / "small"
+    _moved_copy(gen, big, BIG, FAR)
+    _moved_copy(ref, small, SMALL, NEAR)
+    plain = md("eval", gen, ref, *QUICK, "--json")
+    moved = md("eval", big, small, *QUICK, "--json")
+    assert plain.exit_code == moved.exit_code == 0, plain.output + moved.output
+    plain, moved = json.loads(plain.stdout)["metrics"], json.loads(moved.stdout)["metrics"]
+    for key in KEYS_IN_ORDER:
+        for part in ("value", "low", "high"):
+            assert moved[key][part] == pytest.approx(plain[key][part], rel=1e-4, abs=1e-4), key
+    # a set unlike its references: the numbers compared are not all zeros or 100s
+    assert plain["mmd_cd"]["value"] > 1 and plain["nna_cd"]["value"] > 50
+
+
+@pytest.mark.parametrize("kind", list(FOLDERS))
+def test_a_set_against_its_scaled_copy_is_a_perfect_match(md, kind, request, tmp_path):
+    """GEN against GEN blown up and moved: after normalisation every shape meets its own
+    copy, drawn at the same points, so MMD and JSD are ~0 (float rounding), every reference
+    is covered (COV 100%) and every shape's nearest neighbour is its copy in the other set,
+    which 1-NN classifies wrongly every time (1-NNA 0%)."""
+    gen, _ = request.getfixturevalue(FOLDERS[kind])
+    big = tmp_path / "big"
+    _moved_copy(gen, big, BIG, FAR)
+    result = md("eval", gen, big, *QUICK, "--json")
+    assert result.exit_code == 0, result.output
+    metrics = {key: entry["value"] for key, entry in json.loads(result.stdout)["metrics"].items()}
+    # in md eval's units: MMD-CD x10^3, MMD-EMD x10^2, JSD x10^3; a box against a ball of
+    # the fixture scores ~38, ~18 and ~680 (the test above): 1e-3 is float rounding
+    assert metrics["mmd_cd"] < 1e-3 and metrics["mmd_emd"] < 1e-3 and metrics["jsd"] < 1e-3
+    assert metrics["cov_cd"] == metrics["cov_emd"] == 100.0
+    assert metrics["nna_cd"] == metrics["nna_emd"] == 0.0

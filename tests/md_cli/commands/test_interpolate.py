@@ -109,3 +109,66 @@ def test_frames_beyond_what_strip_png_can_hold_are_one_line_before_any_work(cli,
     assert "--frames" not in fits.output and "strip.png" not in fits.output
     beyond = invoke(cli, "interpolate", str(tmp_path), "--frames", "5445", "-o", str(out), code=1)
     assert beyond.output.startswith("Error: --frames 5445: strip.png would be 892,984 x 168 px")
+
+
+# the frames in between start on the arc between the seeds' noises -----------------------
+
+
+def arc(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
+    """The textbook slerp, written here apart from md's: the point at ``w`` of the great
+    circle arc from ``a`` to ``b`` (the angle taken between the flattened arrays), in float64."""
+    a64, b64 = a.astype(np.float64).ravel(), b.astype(np.float64).ravel()
+    theta = np.arccos(a64 @ b64 / (np.linalg.norm(a64) * np.linalg.norm(b64)))
+    mixed = (np.sin((1 - w) * theta) * a64 + np.sin(w * theta) * b64) / np.sin(theta)
+    return mixed.reshape(a.shape)
+
+
+def test_frame_noises_are_the_arc_and_keep_the_seeds_norm():
+    """The starting noises of every frame, both passes, are the test's own slerp of the
+    seeds' noises, so they keep the noise's norm (~sqrt(4V)); the straight line between two
+    independent draws dips to ~1/sqrt(2) of it halfway, where the model saw no input."""
+    from mdcore.diffusion.generation import seeded_noise
+    from mdcore.diffusion.interpolation import frame_noises
+
+    weights = np.linspace(0.0, 1.0, 5)
+    x_T, x_R = frame_noises((2, 6), weights, 500)
+    ends = seeded_noise((2, 6), 500)[:2]
+    for frames, (a, b) in zip((x_T, x_R), ends, strict=True):
+        for w, frame in zip(weights, frames, strict=True):
+            np.testing.assert_allclose(frame, arc(a, b, w), rtol=0, atol=1e-5)
+        norms = np.linalg.norm(frames.reshape(len(weights), -1), axis=1)
+        np.testing.assert_allclose(norms, np.sqrt(500 * 4), rtol=0.05)
+        np.testing.assert_allclose(norms[1:-1], np.linalg.norm(a), rtol=0.03)
+
+
+def test_the_middle_frame_is_the_sample_of_the_slerped_noise(cli, tiny_unet_run, tmp_path):
+    """md interpolate --frames 3: frame 1 (weight 1/2) is the run's sample from the test's own
+    slerp of the two seeds' noises, halfway, drawing from the nearer seed's stream (the
+    second: weight 1/2 is not below 1/2); the ends are md sample's (the test above). A frame
+    from the straight line between the noises comes out another shape."""
+    from mdcore.diffusion.generation import sample_grids, seeded_noise
+    from tests.runs import run_pipeline
+
+    out, run = tmp_path / "three", str(tiny_unet_run)
+    args = ("--seeds", "2", "6", "--frames", "3", "--steps", "3", "-o", str(out))
+    invoke(cli, "interpolate", run, *args)
+    pipeline = run_pipeline(tiny_unet_run, steps=3)  # md interpolate's defaults, 3 steps
+    grid = pipeline.grid
+    (a_T, b_T), _, _ = seeded_noise((2, 6), grid.num_verts)
+    halfway = arc(a_T, b_T, 0.5).astype(np.float32)[None]
+    # slerp keeps the norm: what the model gets is noise of its usual size
+    assert np.linalg.norm(halfway) == pytest.approx(np.linalg.norm(a_T), rel=0.05)
+    _, _, streams = seeded_noise([6], grid.num_verts)
+    x = sample_grids(
+        pipeline.predictor,
+        pipeline.sampler,
+        pipeline.predictor.asarray(halfway),
+        hull=grid.hull_vertices(),
+        generator=streams,
+    )
+    want = pipeline.predictor.numpy(x)[0]
+    got = state(out / "frame_0001.safetensors").numpy()
+    np.testing.assert_array_equal(got[:, 0], want[:, 0])  # the signs, ±1
+    # the record holds offsets in float16: within its rounding (4.9e-4 below 1)
+    np.testing.assert_allclose(got[:, 1:], want[:, 1:], rtol=0, atol=1e-3)
+    assert not np.array_equal(got, state(out / "frame_0000.safetensors").numpy())
