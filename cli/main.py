@@ -27,6 +27,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "md_cli.commands.extract",
     "md_cli.commands.eval",
     "md_cli.commands.render",
+    "md_cli.commands.view",
     "md_cli.commands.bench",
     "md_cli.commands.plugins",
     "md_cli.commands.demo",

@@ -61,6 +61,8 @@ def test_wheel_holds_only_the_five_packages_and_the_bundled_model(tmp_path):
     for name in RUN_FILES + ONNX_FILES:  # the bundled model travels with an install
         assert f"md_models/{NAME}/{name}" in names
     assert "md_models/recipe.sh" not in names
+    for name in ("index.html", "gallery.js", "gallery.css", "three/three.min.js", "three/LICENSE"):
+        assert f"md_cli/gallery/viewer/{name}" in names  # md view's page works from a wheel
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry_points).decode()
     assert "md = md_cli.main:main" in text
