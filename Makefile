@@ -26,9 +26,9 @@ lint: $(VENV)/.installed
 test: lint
 	$(BIN)/python -m pytest -n auto --maxprocesses 4
 
-# Mutation testing of the numeric core (tools/mutation.py, docs/testing.md): by hand, never
-# part of test or CI, hours (a NAME_GLOB runs one part in minutes). mutmut goes into the venv
-# on first use.
+# Mutation testing (tools/mutation.py, docs/testing.md): by hand, never part of test or CI;
+# hours for everything, minutes a group (make mutation GROUPS="train runtime"; GROUPS=generative
+# is the generative half). mutmut goes into the venv on first use.
 MUTMUT := mutmut==3.10.0
 
 $(BIN)/mutmut: $(VENV)/.installed
@@ -36,7 +36,7 @@ $(BIN)/mutmut: $(VENV)/.installed
 	touch $@
 
 mutation: $(BIN)/mutmut
-	$(BIN)/python tools/mutation.py
+	$(BIN)/python tools/mutation.py $(foreach g,$(GROUPS),--group $(g))
 
 clean:
 	rm -rf $(VENV) demo-out build/mutation

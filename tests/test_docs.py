@@ -109,9 +109,10 @@ def test_the_mutation_run_names_only_files_that_exist(monkeypatch):
     the run without a word, so the tool refuses to start, and here the list is checked."""
     tool = mutation_tool()
     assert tool.missing_paths() == []
-    monkeypatch.setitem(tool.SCOPE, "md_plugins/extractors/gone.py", ["x_*"])
-    monkeypatch.setattr(tool, "TESTS", [*tool.TESTS, "tests/test_gone.py"])
+    gone = tool.Group({"md_plugins/extractors/gone.py": ["x_*"]}, ["tests/test_gone.py"])
+    monkeypatch.setitem(tool.GROUPS, "gone", gone)
     assert tool.missing_paths() == ["md_plugins/extractors/gone.py", "tests/test_gone.py"]
+    assert tool.missing_paths(tool.chosen(["train"])) == []
 
 
 @pytest.mark.parametrize("timing", [None, "1860\n"], ids=["no run", "seconds alone"])
