@@ -170,6 +170,7 @@ GROUPS = {
         {"md_exporters/runtime.py": ["xǁOnnxModelǁ*", "xǁ_StepNamingǁ*", "x_check_output*"]},
         [
             "tests/md_exporters/test_runtime.py",
+            "tests/md_exporters/test_runtime_checks.py",
             "tests/md_exporters/test_runtime_parity.py",
             "tests/md_exporters/test_families.py",
         ],

@@ -121,3 +121,14 @@ def test_the_runtime_samples_the_refined_offsets_md_sample_samples():
     )  # fmt: skip
     off_by_one = shifted.states(SEEDS)
     assert relative(off_by_one[..., 1:], theirs[..., 1:]) > 10 * BOUND
+
+
+def test_the_runtime_takes_float64_states_and_int32_timesteps_as_the_graph_wants():
+    """A caller's float64 x and int32 t are cast to what the graph declares, giving the eps
+    of float32 and int64 inputs (onnxruntime refuses other input types)."""
+    model = OnnxModel.load(bundled_onnx())
+    x = np.random.default_rng(3).standard_normal((2, model.grid.num_verts, 4))
+    t = np.array([0, 999])
+    np.testing.assert_array_equal(
+        model(x, t.astype(np.int32)), model(x.astype(np.float32), t.astype(np.int64))
+    )
