@@ -262,8 +262,8 @@ def test_the_bare_network_names_the_timestep_of_the_refused_row(tmp_path):
     x = np.zeros((3, NUM_VERTS, 4), np.float32)
     assert np.array_equal(model(x, np.array([1, 2, 3])), x)
     with pytest.raises(ModelOutputError) as caught:
-        model(x, np.array([5, LABEL, LABEL]))
-    assert "returned infinite values (1,008 of 1,512 values of eps) at timestep 630;" in str(
+        model(x, np.array([5, LABEL, 7]))  # one row refused, not the first
+    assert "returned infinite values (504 of 1,512 values of eps) at timestep 630;" in str(
         caught.value
     )
     assert caught.value.step is None
