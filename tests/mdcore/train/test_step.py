@@ -124,3 +124,34 @@ def test_a_step_trains_the_rows_of_the_families_it_reads_and_no_other():
     moved = (table.detach() - before).abs().amax(dim=1)
     assert moved[0] > 0 and moved[2] > 0
     assert moved[1] == 0 and moved[3] == 0  # family 1 and "no family" were not read
+
+
+def test_the_draws_cover_their_ranges_and_follow_the_seed():
+    """t uniform over all of [0, T), the shift over all of [-shift, shift]^3, and another seed
+    draws other numbers (the step and the seed both seed the stream)."""
+    config = TrainConfig(batch=64, seed=5, shift=0.2)
+    generator = torch.Generator()
+    draws = [step_draws(config, 4, s, 8, generator, DistInfo()) for s in range(4)]
+    t, _, shift = (torch.cat(parts) for parts in zip(*draws, strict=True))
+    assert set(t.tolist()) == {0, 1, 2, 3}
+    assert shift.abs().max() <= 0.2 and shift.min() < -0.19 and shift.max() > 0.19
+    other = dataclasses.replace(config, seed=6)
+    for a, b in zip(
+        step_draws(config, 1000, 2, 126, generator, DistInfo()),
+        step_draws(other, 1000, 2, 126, generator, DistInfo()),
+        strict=True,
+    ):
+        assert not torch.equal(a, b)
+    labels = torch.zeros(64, dtype=torch.long)
+    drops = [
+        dropped_labels(
+            dataclasses.replace(config, seed=s, label_dropout=0.5),
+            1,
+            labels,
+            2,
+            generator,
+            DistInfo(),
+        )  # fmt: skip
+        for s in (5, 6)
+    ]
+    assert not torch.equal(*drops)
