@@ -475,6 +475,9 @@ def test_serve_serves_the_gallery_on_localhost_until_ctrl_c(tiny_samples):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # Ctrl-C as a terminal delivers it: a background job (CI, nohup) inherits SIGINT
+        # ignored, and Python then raises no KeyboardInterrupt in the child
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         lines = []
