@@ -214,12 +214,6 @@ family_option = click.option(
 )
 
 
-def family_fields(family: str | None, config: SampleConfig) -> dict[str, object]:
-    """What a sample of ``family`` records of it (samples.jsonl, the grid record): nothing
-    for no family, so an unconditional model's files are what they were before families."""
-    return {} if family is None else {"family": family, "guidance": config.guidance}
-
-
 ema_option = click.option(
     "--ema/--no-ema", default=True, show_default=True, help="EMA or raw weights."
 )

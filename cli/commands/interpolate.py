@@ -10,13 +10,13 @@ from md_cli.options import (
     SEED,
     ManyValues,
     check_out_folder,
-    family_fields,
     family_option,
     generating_options,
     out_folder_option,
     sample_config,
     sampling_options,
 )
+from mdcore.diffusion.guidance import family_fields
 
 LOG = "interpolate.jsonl"
 #: the strip's camera: md complete's view 1, a three-quarter view of the normalised shape
@@ -103,7 +103,7 @@ def _interpolate(written, pipeline, seeds, frames: int, family, device) -> int:
         meshes = []
         for frame in pipeline.interpolate(seeds, frames, family=family, on_step=bar.update):
             settings = {"seeds": list(seeds), "weight": frame.weight, "steps": config.steps}
-            settings |= family_fields(family, config)
+            settings |= family_fields(family, config.guidance)
             line = {
                 "frame": frame.index,
                 "refine": config.refine,

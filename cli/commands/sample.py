@@ -11,13 +11,13 @@ from md_cli.options import (
     COMPILE_NOTE,
     SEED,
     check_out_folder,
-    family_fields,
     family_option,
     generating_options,
     out_folder_option,
     sample_config,
     sampling_options,
 )
+from mdcore.diffusion.guidance import family_fields
 from mdcore.errors import MdError
 
 #: the log of a sample set, one line per sample
@@ -113,7 +113,8 @@ def command(
     )  # a RUN that is not one fails before the bar
     pipeline.check_family(family)
     config = pipeline.config
-    settings = {"sampler": config.sampler, "steps": config.steps, **family_fields(family, config)}
+    settings = {"sampler": config.sampler, "steps": config.steps}
+    settings |= family_fields(family, config.guidance)
     with hold(out, "md sample"):
         check_out_folder(out, LOG, overwrite or resume)  # again: another md may have written
         written = SampleSet(

@@ -19,6 +19,7 @@ from typing import Any
 import torch
 
 from mdcore.atomic import atomic_write_npy, atomic_write_text
+from mdcore.diffusion.guidance import family_fields
 from mdcore.diffusion.loop import check_free_last
 from mdcore.diffusion.pipeline import Condition, Pipeline
 from mdcore.eval.surface_quality import surface_quality
@@ -195,8 +196,7 @@ def complete(
             "steps": config.steps,
             "free_last": condition.free_last,
         }
-        if family is not None:
-            settings |= {"family": family, "guidance": config.guidance}
+        settings |= family_fields(family, config.guidance)
         line = {"name": name, "index": s.index, "refine": config.refine}
         line |= {"seconds": round(s.seconds, 4), **settings, **scores(s.mesh, source, eval_points)}
         lines.append(out.write(name, s.x, s.mesh, record={**about, **settings}, line=line))

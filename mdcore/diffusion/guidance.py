@@ -56,6 +56,12 @@ def guided(
     return eps
 
 
+def family_fields(family: str | None, guidance: float) -> dict[str, object]:
+    """What a sample of ``family`` records of it (samples.jsonl, the grid record): nothing
+    for no family, so an unconditional model's files are what they were before families."""
+    return {} if family is None else {"family": family, "guidance": guidance}
+
+
 def calls_per_step(label: int | None, scale: float) -> int:
     """Network batch rows per sample and step: 2 where :func:`guided` runs both terms."""
     return 1 if label is None or scale in (0, 1) else 2

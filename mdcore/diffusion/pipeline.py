@@ -204,23 +204,25 @@ class Pipeline:
         predict = self._predict_eps(family)
         return self._samples(seeds, condition, predict, family, on_step)
 
-    def check_family(self, family: str | None) -> None:
-        """:raises FieldError: ``family`` is not one of the model's, or a guidance scale
-        other than 1 is asked for without a family, which it would not guide (a verb calls
-        it before it writes anything)."""
-        family_label(self.families, family)
+    def check_family(self, family: str | None) -> int | None:
+        """The label of ``family`` (None for no family).
+
+        :raises FieldError: ``family`` is not one of the model's, or a guidance scale other
+            than 1 is asked for without a family, which it would not guide (a verb calls it
+            before it writes anything)."""
+        label = family_label(self.families, family)
         if family is None and self.config.guidance != 1:
             raise FieldError(
                 "guidance",
                 self.config.guidance,
                 "guides the samples of a family; give --family NAME, or leave --guidance out",
             )
+        return label
 
     def _predict_eps(self, family: str | None) -> _Guided:
         """The loop's eps predictor for ``family`` (:func:`~mdcore.diffusion.guidance.guided`)
         and the network rows a sample takes per step."""
-        self.check_family(family)
-        label = family_label(self.families, family)
+        label = self.check_family(family)
         scale = self.config.guidance
         return _Guided(
             guided(self.predictor, label, len(self.families), scale), calls_per_step(label, scale)
