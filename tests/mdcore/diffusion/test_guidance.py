@@ -9,7 +9,7 @@ import torch
 
 import mdcore
 from mdcore.diffusion.config import SampleConfig
-from mdcore.diffusion.guidance import calls_per_step, family_label, guided
+from mdcore.diffusion.guidance import calls_per_step, family_fields, family_label, guided
 from mdcore.diffusion.pipeline import Pipeline
 from mdcore.diffusion.schedule import NoiseSchedule
 from mdcore.diffusion.torch_pipeline import TorchPredictor
@@ -64,10 +64,18 @@ def test_no_family_calls_the_predictor_without_a_label(x):
 def test_family_label_names_what_the_model_has():
     assert family_label(("ball", "blob"), "blob") == 1
     assert family_label(("ball", "blob"), None) is None
-    with pytest.raises(FieldError, match="families are ball, blob"):
-        family_label(("ball", "blob"), "chair")
-    with pytest.raises(FieldError, match="trained without families"):
-        family_label((), "chair")
+    for families, problem in ((("ball", "blob"), "families are ball, blob"), ((), "without")):
+        with pytest.raises(FieldError, match=problem) as caught:
+            family_label(families, "chair")
+        assert (caught.value.field, caught.value.value) == ("family", "chair")
+
+
+def test_what_a_sample_records_and_calls_of_its_family():
+    assert family_fields(None, 1.0) == {}
+    assert family_fields("blob", 2.5) == {"family": "blob", "guidance": 2.5}
+    # w = 0 is the null label alone and w = 1 the family alone: one call a step
+    assert [calls_per_step(0, w) for w in (0, 1, 2.5)] == [1, 1, 2]
+    assert calls_per_step(None, 2.5) == 1
 
 
 def test_guidance_zero_is_the_unconditional_model(tiny_family_run):

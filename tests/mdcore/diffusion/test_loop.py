@@ -118,7 +118,7 @@ def test_free_last_must_leave_a_step_that_holds_the_known_entries():
         )
 
     assert run(4).shape == (B, V, C)  # the first step still replaces
-    for free_last in (5, 6, -1):  # every step free would hold nothing
+    for free_last in (5, 6, -1, True, 2.0):  # every step free would hold nothing; not counts
         with pytest.raises(FieldError, match=r"must be 0 to 4: fewer than the 5 steps") as caught:
             run(free_last)
         assert (caught.value.field, caught.value.value) == ("free_last", free_last)
@@ -207,3 +207,15 @@ def test_progress_is_called_once_a_step():
 def test_bad_conditioning_says_what_to_fix(options, hint):
     with pytest.raises(MdError, match=hint):
         generate(RecordingModel(), samplers(5)["ddim"], np.ones((B, V, C)), **options)
+
+
+def test_a_network_of_the_wrong_shape_is_named_with_the_step():
+    def wrong(x, t):
+        return x[:, :-1] if int(t[0]) < 50 else x  # wrong from the step below t = 50
+
+    with pytest.raises(MdError) as caught:
+        generate(wrong, samplers(5)["ddim"], np.ones((B, V, C)))
+    assert str(caught.value) == (
+        f"the network returned eps [{B}, {V - 1}, {C}] for x [{B}, {V}, {C}] at step 3 of 5: "
+        "it is no denoiser of this grid's [B, V, C]"
+    )

@@ -155,3 +155,28 @@ def test_the_draws_cover_their_ranges_and_follow_the_seed():
         for s in (5, 6)
     ]
     assert not torch.equal(*drops)
+
+
+def test_dropout_masks_follow_the_step_and_the_process(data, monkeypatch):
+    """What dropout draws inside the loss is seeded by (seed, step, rank): the processes of a
+    data-parallel run drop different units, and a resumed step drops the same ones."""
+    monkeypatch.setattr("mdcore.train.step.distributed.wrap", lambda model, info, device: model)
+    grid, model = tiny_unet()
+
+    def draws(rank: int, step: int) -> torch.Tensor:
+        trainer = Trainer(
+            model, NoiseSchedule(), TrainConfig(batch=4), torch.device("cpu"), DistInfo(rank, 2)
+        )
+        seen = []
+
+        def runner(x_t, t):  # what a Dropout layer would draw, recorded
+            seen.append(torch.rand(16))
+            return torch.zeros_like(x_t)
+
+        trainer.runner = runner
+        trainer.loss(data.x[:2], step)
+        return seen[0]
+
+    assert torch.equal(draws(0, 5), draws(0, 5))
+    assert not torch.equal(draws(0, 5), draws(1, 5))
+    assert not torch.equal(draws(0, 5), draws(0, 6))
