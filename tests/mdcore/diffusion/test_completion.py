@@ -66,6 +66,7 @@ def test_the_condition_holds_the_fit_state_at_the_known_vertices():
     np.testing.assert_array_equal(condition.mask[:, 0], known_vertices(GRID, view))
     assert condition.known.dtype == np.float32 and condition.mask.dtype == bool
     assert condition.mask.shape == (GRID.num_verts, 1) and condition.free_last == 3
+    assert view_condition(GRID, view, fit).free_last == 0  # held to the end unless asked
 
 
 def complete(run, condition: Condition, n: int = 3, **options):

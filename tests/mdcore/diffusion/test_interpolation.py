@@ -45,12 +45,24 @@ def test_frame_noises_run_along_the_arc_between_the_seeds_noises():
 
 @pytest.mark.parametrize(
     ("seeds", "frames", "field"),
-    [((3, 3), 4, "seeds"), ((1, 2, 3), 4, "seeds"), (SEEDS, 1, "frames")],
+    [
+        ((3, 3), 4, "seeds"),
+        ((1, 2, 3), 4, "seeds"),
+        (SEEDS, 1, "frames"),
+        (SEEDS, 2.5, "frames"),
+        (SEEDS, True, "frames"),
+    ],
 )
 def test_bad_seeds_or_frames_name_the_field(seeds, frames, field):
     with pytest.raises(FieldError) as caught:
         frame_weights(seeds, frames)
     assert caught.value.field == field
+    assert caught.value.value == (frames if field == "frames" else list(seeds))
+    assert caught.value.problem.startswith("must be an integer" if field == "frames" else "give")
+
+
+def test_two_frames_are_the_two_ends():
+    assert frame_weights(SEEDS, 2).tolist() == [0.0, 1.0]
 
 
 def test_slerp_follows_the_arc_between_its_ends():

@@ -3,6 +3,7 @@ checkpoints passed over, and the flat layout of older runs."""
 
 from __future__ import annotations
 
+import errno
 import json
 import re
 import shutil
@@ -193,6 +194,36 @@ def test_a_swapped_file_of_the_run_itself_fails_its_sha256_on_resume(data, run, 
     assert not newer.exists()  # removed when the run was opened
 
 
+def test_a_file_without_a_run_id_is_foreign_in_a_checkpoint_folder(run, tmp_path):
+    stripped = copy_run(run, tmp_path / "stripped")
+    folder = checkpoint_folder(stripped, 4)
+    path = folder / "ema.safetensors"
+    save_file(tensors(path), str(path), metadata={"step": "4"})  # no run_id
+    with pytest.raises(CheckpointError) as caught:
+        load_checkpoint(stripped)
+    ours = read_run_config(run).run_id
+    assert str(caught.value).startswith(
+        f"{path} belongs to a run without an id but the run is run {ours}: it was copied in"
+    )
+
+
+def test_an_ema_file_that_does_not_fit_the_network_is_refused_on_resume(data, run, tmp_path):
+    edited = copy_run(run, tmp_path / "edited")
+    folder = checkpoint_folder(edited, 4)
+    with safe_open(str(folder / "ema.safetensors"), framework="pt") as f:
+        metadata = f.metadata()
+    ema = tensors(folder / "ema.safetensors")
+    ema["conv_in.weight"] = torch.zeros(3, *ema["conv_in.weight"].shape[1:])
+    save_file(ema, str(tmp_path / "ema"), metadata=metadata)
+    rewrite(folder, "ema.safetensors", (tmp_path / "ema").read_bytes())  # its digest listed
+    with pytest.raises(CheckpointError) as caught:
+        open_run(data, edited, resume=True)
+    assert str(caught.value).startswith(
+        f"{folder / 'ema.safetensors'} does not fit the network of unet3d (preset tiny) on bcc-8"
+    )
+    assert "conv_in.weight" in str(caught.value)
+
+
 @pytest.mark.parametrize(
     "edit, problem",
     [
@@ -214,6 +245,73 @@ def test_a_train_state_json_of_the_wrong_shape_is_one_line_naming_it(
         open_run(data, edited, resume=True)
     assert str(error.value).startswith(f"{folder / 'train_state.json'}: {problem}")
     assert "\n" not in str(error.value)
+
+
+def _edited_optimizer_state(run, to, edit):
+    """A copy of ``run`` whose newest train_state.safetensors went through ``edit``."""
+    edited = copy_run(run, to)
+    folder = checkpoint_folder(edited, 4)
+    path = folder / "train_state.safetensors"
+    with safe_open(str(path), framework="pt") as f:
+        metadata = f.metadata()
+    state = tensors(path)
+    edit(state)
+    save_file(state, str(to.parent / "state"), metadata=metadata)
+    rewrite(folder, path.name, (to.parent / "state").read_bytes())
+    return edited, path
+
+
+@pytest.mark.parametrize(
+    "edit, problem",
+    [
+        (lambda s: s.update({"state/conv_in.weight": torch.zeros(1)}),
+         "holds state/conv_in.weight, which is no optimiser state"),
+        (lambda s: s.update({"adam/conv_in.weight/exp_avg": torch.zeros(1)}),
+         "holds adam/conv_in.weight/exp_avg, which is no optimiser state"),
+        (lambda s: s.update({"state/gone.weight/exp_avg": torch.zeros(1)}),
+         "holds state for gone.weight, which the model lacks"),
+        (lambda s: s.update({"state/conv_in.bias/exp_avg": torch.zeros(3)}),
+         "does not match the model: state/conv_in.bias/exp_avg is [3] but conv_in.bias is [8]"),
+    ],
+    ids=["two-parts", "wrong-head", "unknown-parameter", "short-bias"],
+)  # fmt: skip
+def test_optimiser_state_that_does_not_fit_the_model_is_named(data, run, tmp_path, edit, problem):
+    edited, path = _edited_optimizer_state(run, tmp_path / "edited", edit)
+    with pytest.raises(CheckpointError) as caught:
+        open_run(data, edited, resume=True)
+    assert str(caught.value) == f"{path} {problem}"
+
+
+def test_a_family_run_loads_with_its_label_embedding(tiny_family_run, tmp_path):
+    checkpoint = load_checkpoint(tiny_family_run)
+    assert checkpoint.config.families == ("ball", "blob")
+    assert checkpoint.model.config.num_classes == 2
+    edited = copy_run(tiny_family_run, tmp_path / "edited")
+    folder = newest(edited)
+    config = json.loads((folder / "config.json").read_text())
+    config["model"]["num_classes"] = 3
+    rewrite(folder, "config.json", json.dumps(config).encode())
+    with pytest.raises(MdError, match=r"config.json names 2 families but its model config has n"):
+        load_checkpoint(edited)
+
+
+def test_a_failed_write_is_an_os_error_with_the_code_safetensors_gave(monkeypatch, run, tmp_path):
+    from safetensors import SafetensorError
+
+    from mdcore.train import checkpoint
+
+    config = read_run_config(run)
+    for text, code in (("I/O error: No space left on device (os error 28)", 28),
+                       ("something else", errno.EIO)):  # fmt: skip
+
+        def fail(*args, text=text, **kwargs):
+            raise SafetensorError(text)
+
+        monkeypatch.setattr(checkpoint, "save_file", fail)
+        with pytest.raises(OSError) as caught:
+            checkpoint._tensor_file({"w": torch.ones(2)}, config)(tmp_path / "w.safetensors")
+        assert caught.value.errno == code
+        assert caught.value.strerror == f"SafetensorError: {text}"
 
 
 def test_a_manifest_that_does_not_parse_makes_its_checkpoint_damaged(run, tmp_path):
@@ -261,6 +359,19 @@ def test_a_flat_run_loads_as_before(run, tmp_path):
     (flat / "model.safetensors").unlink()
     with pytest.raises(CheckpointError, match=r"model.safetensors is missing"):
         load_checkpoint(flat, ema=False)
+
+
+def test_a_flat_run_given_an_id_loads_its_files_without_one_and_refuses_another_runs(run, tmp_path):
+    """A flat run that a resume gave an id (config.json) before its first new checkpoint:
+    its old files carry no id and still load; a file with another run's id does not."""
+    flat = flatten(run, tmp_path / "flat")
+    config = json.loads((flat / "config.json").read_text())
+    (flat / "config.json").write_text(json.dumps({**config, "run_id": "0123456789abcdef"}))
+    assert load_checkpoint(flat).config.step == 4
+    path = flat / "ema.safetensors"
+    save_file(tensors(path), str(path), metadata={"step": "4", "run_id": "fedcba9876543210"})
+    with pytest.raises(CheckpointError, match=r"belongs to run fedcba9876543210 but the run is"):
+        load_checkpoint(flat)
 
 
 def test_flat_files_of_different_steps_are_refused(run, tmp_path):
