@@ -282,6 +282,59 @@ def test_optimiser_state_that_does_not_fit_the_model_is_named(data, run, tmp_pat
     assert str(caught.value) == f"{path} {problem}"
 
 
+@pytest.mark.parametrize(
+    "edit, problem",
+    [
+        (lambda c: c.update(denoiser="nope"), "names denoiser 'nope', which no installed plugin"),
+        (lambda c: c.update(grid="nope"), "names grid 'nope', which no installed plugin"),
+        (lambda c: c["model"].update(depth=3), "depth"),
+    ],
+    ids=["denoiser", "grid", "model-key"],
+)
+def test_a_config_json_naming_what_cannot_be_built_is_named(run, tmp_path, edit, problem):
+    edited = copy_run(run, tmp_path / "edited")
+    folder = checkpoint_folder(edited, 4)
+    config = json.loads((folder / "config.json").read_text())
+    edit(config)
+    rewrite(folder, "config.json", json.dumps(config).encode())
+    with pytest.raises(MdError) as caught:
+        load_checkpoint(edited)
+    assert str(caught.value).startswith(str(folder / "config.json"))
+    assert problem in str(caught.value)
+
+
+def test_a_weights_file_that_does_not_parse_is_named(run, tmp_path):
+    edited = copy_run(run, tmp_path / "edited")
+    folder = checkpoint_folder(edited, 4)
+    rewrite(folder, "ema.safetensors", b"\x08\x00\x00\x00\x00\x00\x00\x00{bad json")
+    with pytest.raises(CheckpointError) as caught:
+        load_checkpoint(edited)
+    assert str(caught.value).startswith(
+        f"{folder / 'ema.safetensors'}: not a readable checkpoint file (Error while deserializing"
+    )
+
+
+@pytest.mark.parametrize(
+    "edit, problem",
+    [
+        (lambda groups: groups[0]["params"].append("gone.weight"),
+         "names parameter 'gone.weight', which the model lacks"),
+        (lambda groups: groups[0]["params"].pop(), "does not fit the optimiser: "),
+    ],
+    ids=["unknown-parameter", "one-parameter-short"],
+)  # fmt: skip
+def test_param_groups_that_do_not_fit_the_model_are_named(data, run, tmp_path, edit, problem):
+    edited = copy_run(run, tmp_path / "edited")
+    folder = checkpoint_folder(edited, 4)
+    state = json.loads((folder / "train_state.json").read_text())
+    edit(state["param_groups"])
+    rewrite(folder, "train_state.json", json.dumps(state).encode())
+    with pytest.raises(CheckpointError) as caught:
+        open_run(data, edited, resume=True)
+    assert problem in str(caught.value)
+    assert str(caught.value).startswith(str(folder / "train_state"))
+
+
 def test_a_family_run_loads_with_its_label_embedding(tiny_family_run, tmp_path):
     checkpoint = load_checkpoint(tiny_family_run)
     assert checkpoint.config.families == ("ball", "blob")
