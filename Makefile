@@ -28,15 +28,17 @@ test: lint
 
 # Mutation testing (tools/mutation.py, docs/testing.md): by hand, never part of test or CI;
 # hours for everything, minutes a group (make mutation GROUPS="train runtime"; GROUPS=generative
-# is the generative half). mutmut goes into the venv on first use.
+# is the generative half; WORKERS=2 runs two mutants at once). mutmut goes into the venv on
+# first use.
 MUTMUT := mutmut==3.10.0
+WORKERS ?= 1
 
 $(BIN)/mutmut: $(VENV)/.installed
 	$(BIN)/pip install -q '$(MUTMUT)'
 	touch $@
 
 mutation: $(BIN)/mutmut
-	$(BIN)/python tools/mutation.py $(foreach g,$(GROUPS),--group $(g))
+	$(BIN)/python tools/mutation.py --max-children $(WORKERS) $(foreach g,$(GROUPS),--group $(g))
 
 clean:
 	rm -rf $(VENV) demo-out build/mutation
