@@ -331,8 +331,19 @@ def test_bad_options_are_refused(options, hint):
 
 
 def test_eta_does_not_apply():
-    with pytest.raises(FieldError, match="does not apply to the dpm-solver-pp sampler"):
+    with pytest.raises(FieldError, match="does not apply to the dpm-solver-pp sampler") as caught:
         build_sampler("dpm-solver-pp", DPMSolverPlusPlusSampler, SCHEDULE, {"eta": 0.0})
+    assert (caught.value.field, caught.value.value) == ("eta", 0.0)
+
+
+def test_build_sampler_passes_the_options_on():
+    options = {"spacing": "quadratic", "lower_order_final": False, "clip_x0": False}
+    sampler = build_sampler("dpm-solver-pp", DPMSolverPlusPlusSampler, SCHEDULE, options)
+    assert (sampler.spacing, sampler.lower_order_final, sampler.clip_x0) == (
+        "quadratic",
+        False,
+        False,
+    )
 
 
 # through the pipeline, the CLI and the runtime -------------------------------------------

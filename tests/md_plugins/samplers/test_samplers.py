@@ -91,8 +91,9 @@ def test_timesteps_are_n_descending_int64_labels(name, n):
 @pytest.mark.parametrize("name", SAMPLERS)
 @pytest.mark.parametrize("n", [0, T + 1, 2.5, True])
 def test_set_timesteps_refuses_impossible_counts(name, n):
-    with pytest.raises(MdError, match=r"\[1, 1000\]"):
+    with pytest.raises(MdError, match=r"\[1, 1000\]") as caught:
         make(name).set_timesteps(n)
+    assert (caught.value.field, caught.value.value) == ("steps", n)
 
 
 @pytest.mark.parametrize("name", SAMPLERS)

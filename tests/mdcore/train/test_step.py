@@ -159,14 +159,14 @@ def test_the_draws_cover_their_ranges_and_follow_the_seed():
 
 def test_dropout_masks_follow_the_step_and_the_process(data, monkeypatch):
     """What dropout draws inside the loss is seeded by (seed, step, rank): the processes of a
-    data-parallel run drop different units, and a resumed step drops the same ones."""
+    data-parallel run drop different units, a resumed step drops the same ones, and runs of
+    two seeds differ."""
     monkeypatch.setattr("mdcore.train.step.distributed.wrap", lambda model, info, device: model)
     grid, model = tiny_unet()
 
-    def draws(rank: int, step: int) -> torch.Tensor:
-        trainer = Trainer(
-            model, NoiseSchedule(), TrainConfig(batch=4), torch.device("cpu"), DistInfo(rank, 2)
-        )
+    def draws(rank: int, step: int, seed: int = 0) -> torch.Tensor:
+        config = TrainConfig(batch=4, seed=seed)
+        trainer = Trainer(model, NoiseSchedule(), config, torch.device("cpu"), DistInfo(rank, 2))
         seen = []
 
         def runner(x_t, t):  # what a Dropout layer would draw, recorded
@@ -180,3 +180,4 @@ def test_dropout_masks_follow_the_step_and_the_process(data, monkeypatch):
     assert torch.equal(draws(0, 5), draws(0, 5))
     assert not torch.equal(draws(0, 5), draws(1, 5))
     assert not torch.equal(draws(0, 5), draws(0, 6))
+    assert not torch.equal(draws(0, 5), draws(0, 5, seed=1))
