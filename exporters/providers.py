@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from md_exporters.openvino_graph import REWRITE
 from mdcore.atomic import atomic_write
 from mdcore.cache import cache_dir
 from mdcore.errors import MdError
@@ -103,7 +104,8 @@ def choose(
         return "cpu"
     import onnxruntime as ort
 
-    key = f"{sha256} onnxruntime {ort.__version__} threads {threads or 'default'}"
+    # the graph rewrite's tag: OpenVINO runs a rewritten copy, tried again when it changes
+    key = f"{sha256} onnxruntime {ort.__version__} threads {threads or 'default'} {REWRITE}"
     cache = _read_cache()
     trials = _cached_trials(cache.get(key))
     if {trial.provider for trial in trials} != set(names):

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from md_exporters.model_json import ExportedGrid, ModelFileError, ModelJson, read_model_json
+from md_exporters.openvino_graph import group_norms_as_reductions
 from md_exporters.providers import PROVIDERS, check_provider, choose, provider_config
 from mdcore import registry as mdcore_registry
 from mdcore.diffusion.config import MAX_SEED, SampleConfig
@@ -338,7 +339,9 @@ def _session(path: Path, threads: int | None, provider: str) -> Any:
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         return ort.InferenceSession(
-            str(path), sess_options=options, providers=[provider_config(provider, threads)]
+            session_graph(path, provider),
+            sess_options=options,
+            providers=[provider_config(provider, threads)],
         )
     except onnxruntime_errors() as exc:
         on = "" if provider == "cpu" else f" with the {provider} provider"
@@ -346,6 +349,23 @@ def _session(path: Path, threads: int | None, provider: str) -> Any:
             f"{path}: onnxruntime cannot load it{on} ({' '.join(str(exc).split())[:200]}); "
             "re-export it with md export"
         ) from None
+
+
+def session_graph(path: Path, provider: str) -> str | bytes:
+    """What ``provider``'s session is made from: the file, or for OpenVINO the file's graph
+    with its GroupNorms as reductions (:mod:`md_exporters.openvino_graph`), as bytes. Without
+    the onnx package (an app may install the runtime without it) OpenVINO gets the file as
+    it is, which it runs slower."""
+    if provider != "openvino":
+        return str(path)
+    try:
+        import onnx
+    except ImportError:
+        return str(path)
+    model = onnx.load(str(path))
+    if group_norms_as_reductions(model) == 0:
+        return str(path)
+    return model.SerializeToString()
 
 
 @dataclass(frozen=True, eq=False)

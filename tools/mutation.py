@@ -167,7 +167,14 @@ GROUPS = {
         ],
     ),
     "runtime": Group(
-        {"md_exporters/runtime.py": ["xǁOnnxModelǁ*", "xǁ_StepNamingǁ*", "x_check_output*"]},
+        {  # the network call and its checks (the whole class is ~640 mutants, an hour)
+            "md_exporters/runtime.py": [
+                "xǁOnnxModelǁ__call__*",
+                "xǁOnnxModelǁ_labels*",
+                "xǁ_StepNamingǁ*",
+                "x_check_output*",
+            ]
+        },
         [
             "tests/md_exporters/test_runtime.py",
             "tests/md_exporters/test_runtime_checks.py",
