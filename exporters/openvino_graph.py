@@ -1,4 +1,5 @@
-"""The exported graph as the OpenVINO provider runs it fastest: GroupNorms as reductions.
+"""The exported graph as the OpenVINO provider runs it fastest: GroupNorms as reductions,
+nearest upsampling as Resize.
 
 torch.onnx writes a GroupNorm as Reshape [B, G, -1], InstanceNormalization, Reshape back (then
 the affine Mul and Add). OpenVINO keeps 3-D volumes channels-blocked, and a reshape that splits
@@ -8,6 +9,10 @@ normalisation written as reductions over the spatial axes (per-channel means ave
 group's channels on the small [B, C, 1, 1, 1] tensors) never reshapes the volume. onnxruntime's
 own CPU provider is faster with the InstanceNormalization form (one fused kernel), so the file
 keeps it and the runtime rewrites its copy for OpenVINO when a session is made.
+
+md export writes nearest upsampling as copies (Unsqueeze, Expand, Reshape per axis), which
+onnxruntime's CPU provider runs 3x faster than its Resize; OpenVINO runs those Expands with its
+reference kernel (the largest one 5% of a batch-8 call) and Resize with a tuned one.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ import numpy as np
 
 #: what a rewritten graph is tagged with in the provider trials' cache (a new rewrite must
 #: be tried again before auto trusts it)
-REWRITE = "groupnorm-reductions-1"
+REWRITE = "groupnorm-reductions-1 upsample-resize-1"
 
 
 def group_norms_as_reductions(model: Any) -> int:
@@ -79,10 +84,7 @@ def group_norms_as_reductions(model: Any) -> int:
     del graph.node[:]
     graph.node.extend(_live(nodes, {out.name for out in graph.output}))
     graph.initializer.extend(added.values())
-    read = {name for node in graph.node for name in node.input}
-    kept = [init for init in graph.initializer if init.name in read]
-    del graph.initializer[:]
-    graph.initializer.extend(kept)
+    _drop_unread(graph)
     return len(replaced)
 
 
@@ -157,3 +159,97 @@ def _live(nodes: list[Any], outputs: set[str]) -> list[Any]:
             kept.append(node)
             needed.update(node.input)
     return kept[::-1]
+
+
+def upsample_copies_as_resize(model: Any) -> int:
+    """Rewrite md export's nearest upsampling by copies in ``model`` (in place) as ONNX Resize
+    (nearest, asymmetric, floor: output cell i reads input cell i // s); returns how many
+    upsamplings (runs of consecutive axes become one Resize).
+
+    The form, per axis a of x [B, C, D, H, W]: ``Unsqueeze(h, [a + 1])``, an Expand by a
+    constant block of ones but s at a + 1, read by one Reshape (which merges the two axes);
+    anything else is left as it is."""
+    from onnx import helper, numpy_helper
+
+    graph = model.graph
+    producer = {out: node for node in graph.node for out in node.output}
+    readers: dict[str, list[Any]] = {}
+    for node in graph.node:
+        for name in node.input:
+            readers.setdefault(name, []).append(node)
+    constants = {init.name: numpy_helper.to_array(init) for init in graph.initializer}
+    copies = {}  # the Reshape's output -> (h, axis of h, factor, the three nodes)
+    for expand in graph.node:
+        found = _copies(expand, producer, readers, constants)
+        if found is not None:
+            copies[found[3][2].output[0]] = found
+    # a run of copies, each read by the next alone, is one upsampling of several axes
+    following = {copy[0]: out for out, copy in copies.items()}  # h -> the copies of h
+
+    def chained(out: str) -> bool:
+        return out in following and len(readers[out]) == 1
+
+    added, dropped, replaced = [], set(), {}
+    for start, (h, *_) in copies.items():
+        if h in copies and chained(h):
+            continue  # inside a run that starts earlier
+        scales, out = np.ones(5, np.float32), start
+        while True:
+            _, axis, factor, nodes = copies[out]
+            scales[axis] *= factor
+            dropped |= {id(node) for node in nodes}
+            if not chained(out):
+                break
+            out = following[out]
+        name = f"md_resize{len(replaced)}_scales"
+        added.append(numpy_helper.from_array(scales, name))
+        replaced[out] = helper.make_node(
+            "Resize",
+            [h, "", name],
+            [out],
+            mode="nearest",
+            coordinate_transformation_mode="asymmetric",
+            nearest_mode="floor",
+        )
+    if not replaced:
+        return 0
+    nodes = []
+    for node in graph.node:
+        if id(node) not in dropped:
+            nodes.append(node)
+        elif node.output[0] in replaced:
+            nodes.append(replaced[node.output[0]])
+    del graph.node[:]
+    graph.node.extend(_live(nodes, {out.name for out in graph.output}))
+    graph.initializer.extend(added)
+    _drop_unread(graph)
+    return len(replaced)
+
+
+def _copies(expand, producer, readers, constants) -> tuple[str, int, int, list[Any]] | None:
+    """(h, the axis of h it grows, the factor, [Unsqueeze, Expand, Reshape]) where ``expand``
+    is the middle of md export's copies along one axis; None otherwise."""
+    if expand.op_type != "Expand":
+        return None
+    unsqueeze = producer.get(expand.input[0])
+    after = readers.get(expand.output[0], [])
+    if unsqueeze is None or unsqueeze.op_type != "Unsqueeze" or len(unsqueeze.input) != 2:
+        return None
+    if [a.op_type for a in after] != ["Reshape"] or len(readers[unsqueeze.output[0]]) != 1:
+        return None
+    axes, block = constants.get(unsqueeze.input[1]), constants.get(expand.input[1])
+    if axes is None or block is None or axes.size != 1 or block.ndim != 1 or block.size != 6:
+        return None
+    new = int(axes.reshape(-1)[0])
+    others = np.delete(block, new)
+    if not 3 <= new <= 5 or block[new] < 2 or not (others == 1).all():
+        return None
+    return unsqueeze.input[0], new - 1, int(block[new]), [unsqueeze, expand, after[0]]
+
+
+def _drop_unread(graph: Any) -> None:
+    """Remove the initializers no node reads."""
+    read = {name for node in graph.node for name in node.input}
+    kept = [init for init in graph.initializer if init.name in read]
+    del graph.initializer[:]
+    graph.initializer.extend(kept)

@@ -25,8 +25,12 @@ from mdcore.atomic import atomic_write
 from mdcore.cache import cache_dir
 from mdcore.errors import MdError
 
-#: the providers md configures: name -> onnxruntime's provider id
+#: the onnxruntime providers md configures: name -> onnxruntime's provider id
 PROVIDERS = {"cpu": "CPUExecutionProvider", "openvino": "OpenVINOExecutionProvider"}
+
+#: the providers that are another runtime behind an onnxruntime session's ``run``: name -> the
+#: Python package it needs (:mod:`md_exporters.openvino_session`)
+NATIVE = {"openvino-native": "openvino"}
 
 #: largest relative difference from the CPU provider that ``auto`` accepts
 PARITY = 1e-4
@@ -37,7 +41,8 @@ TRIAL_CALLS = 3
 #: how to install each provider that is not onnxruntime's own
 INSTALL = {
     "openvino": "pip uninstall -y onnxruntime && pip install onnxruntime-openvino "
-    "(it replaces onnxruntime; docs/deploy.md)"
+    "(it replaces onnxruntime; docs/deploy.md)",
+    "openvino-native": "pip install openvino (beside onnxruntime; docs/deploy.md)",
 }
 
 
@@ -60,11 +65,15 @@ class Trial:
 
 
 def installed() -> list[str]:
-    """The names of :data:`PROVIDERS` this onnxruntime offers, ``cpu`` first."""
+    """The names of :data:`PROVIDERS` this onnxruntime offers, ``cpu`` first, then those of
+    :data:`NATIVE` whose package is installed."""
+    import importlib.util
+
     import onnxruntime as ort
 
     available = set(ort.get_available_providers())
-    return [name for name, provider in PROVIDERS.items() if provider in available]
+    names = [name for name, provider in PROVIDERS.items() if provider in available]
+    return names + [name for name, package in NATIVE.items() if importlib.util.find_spec(package)]
 
 
 def check_provider(name: str) -> None:
@@ -72,8 +81,8 @@ def check_provider(name: str) -> None:
     says how to install it."""
     if name == "auto" or name in installed():
         return
-    if name not in PROVIDERS:
-        known = ", ".join(["auto", *PROVIDERS])
+    if name not in PROVIDERS and name not in NATIVE:
+        known = ", ".join(["auto", *PROVIDERS, *NATIVE])
         raise ProviderError(f"unknown provider {name!r}; use one of {known}")
     raise ProviderError(f"the {name} provider is not installed: {INSTALL[name]}")
 

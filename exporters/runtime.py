@@ -36,8 +36,8 @@ from typing import Any
 import numpy as np
 
 from md_exporters.model_json import ExportedGrid, ModelFileError, ModelJson, read_model_json
-from md_exporters.openvino_graph import group_norms_as_reductions
-from md_exporters.providers import PROVIDERS, check_provider, choose, provider_config
+from md_exporters.openvino_graph import group_norms_as_reductions, upsample_copies_as_resize
+from md_exporters.providers import NATIVE, PROVIDERS, check_provider, choose, provider_config
 from mdcore import registry as mdcore_registry
 from mdcore.diffusion.config import MAX_SEED, SampleConfig
 from mdcore.diffusion.pipeline import Pipeline, Sample
@@ -193,7 +193,8 @@ class OnnxModel:
     grid: TetGrid
     schedule: NoiseSchedule
     registry: Any = field(repr=False)
-    #: the execution provider the session runs on (:data:`md_exporters.providers.PROVIDERS`)
+    #: the execution provider the session runs on (:data:`md_exporters.providers.PROVIDERS`,
+    #: or :data:`~md_exporters.providers.NATIVE`'s)
     provider: str = "cpu"
 
     @classmethod
@@ -329,6 +330,10 @@ def _grid_factory(registry: Any, grid: ExportedGrid, meta_path: Path) -> tuple[A
 
 
 def _session(path: Path, threads: int | None, provider: str) -> Any:
+    if provider in NATIVE:
+        from md_exporters.openvino_session import OpenVinoSession
+
+        return OpenVinoSession(session_graph(path, provider), path, threads)
     import onnxruntime as ort
 
     options = ort.SessionOptions()
@@ -352,18 +357,18 @@ def _session(path: Path, threads: int | None, provider: str) -> Any:
 
 
 def session_graph(path: Path, provider: str) -> str | bytes:
-    """What ``provider``'s session is made from: the file, or for OpenVINO the file's graph
-    with its GroupNorms as reductions (:mod:`md_exporters.openvino_graph`), as bytes. Without
-    the onnx package (an app may install the runtime without it) OpenVINO gets the file as
-    it is, which it runs slower."""
-    if provider != "openvino":
+    """What ``provider``'s session is made from: the file, or for OpenVINO (either way it
+    comes) the file's graph with its GroupNorms as reductions and its upsampling as Resize
+    (:mod:`md_exporters.openvino_graph`), as bytes. Without the onnx package (an app may
+    install the runtime without it) OpenVINO gets the file as it is, which it runs slower."""
+    if provider not in ("openvino", "openvino-native"):
         return str(path)
     try:
         import onnx
     except ImportError:
         return str(path)
     model = onnx.load(str(path))
-    if group_norms_as_reductions(model) == 0:
+    if group_norms_as_reductions(model) + upsample_copies_as_resize(model) == 0:
         return str(path)
     return model.SerializeToString()
 
@@ -480,7 +485,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--provider",
         default="auto",
-        choices=("auto", *PROVIDERS),
+        choices=("auto", *PROVIDERS, *NATIVE),
         help="onnxruntime execution provider (default: auto, the fastest installed one that "
         "computes what the CPU provider computes; docs/deploy.md)",
     )

@@ -9,7 +9,7 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from md_exporters.openvino_graph import group_norms_as_reductions
+from md_exporters.openvino_graph import group_norms_as_reductions, upsample_copies_as_resize
 from md_exporters.runtime import session_graph
 from md_models import bundled_onnx
 
@@ -83,12 +83,17 @@ def test_an_instance_normalization_of_another_form_is_left_alone():
 def test_the_bundled_model_rewritten_gives_the_same_eps():
     model = onnx.load(str(bundled_onnx()))
     count = sum(node.op_type == "InstanceNormalization" for node in model.graph.node)
+    copies = sum(node.op_type == "Expand" for node in model.graph.node) - 1  # one is the mask's
     assert group_norms_as_reductions(model) == count == 46
+    assert upsample_copies_as_resize(model) >= 3  # the decoder's three upsamplings
+    ops = [node.op_type for node in model.graph.node]
+    assert ops.count("Expand") == 1 + 2 * count  # the mask's and the rewrite's own
+    assert copies == 9 and "Resize" in ops
     onnx.checker.check_model(model)
     assert not {"InstanceNormalization"} & {node.op_type for node in model.graph.node}
     read = {name for node in model.graph.node for name in node.input}
     assert all(init.name in read for init in model.graph.initializer)  # no dead weights
-    assert group_norms_as_reductions(model) == 0  # nothing of the form is left
+    assert group_norms_as_reductions(model) == upsample_copies_as_resize(model) == 0
     rng = np.random.default_rng(0)
     num_verts = model.graph.input[0].type.tensor_type.shape.dim[1].dim_value
     feeds = {
@@ -106,3 +111,45 @@ def test_openvino_sessions_are_made_from_the_rewritten_graph_and_others_from_the
     graph = onnx.load_from_string(session_graph(path, "openvino"))
     ops = {node.op_type for node in graph.graph.node}
     assert "InstanceNormalization" not in ops and "ReduceMean" in ops
+
+
+def copies_graph(shape, factor):
+    """md export's nearest upsampling of x ``shape`` [B, C, D, H, W] by ``factor``, one axis
+    at a time: Unsqueeze, Expand by a block, Reshape to the grown shape."""
+    nodes, inits, h, dims = [], [], "x", list(shape)
+    for i, axis in enumerate((2, 3, 4)):
+        block = [1] * 6
+        block[axis + 1] = factor
+        dims[axis] *= factor
+        inits += [
+            numpy_helper.from_array(np.array([axis + 1], np.int64), f"axes{i}"),
+            numpy_helper.from_array(np.array(block, np.int64), f"block{i}"),
+            numpy_helper.from_array(np.array([0, *dims[1:]], np.int64), f"grown{i}"),
+        ]
+        nodes += [
+            helper.make_node("Unsqueeze", [h, f"axes{i}"], [f"u{i}"]),
+            helper.make_node("Expand", [f"u{i}", f"block{i}"], [f"e{i}"]),
+            helper.make_node("Reshape", [f"e{i}", f"grown{i}"], [f"h{i}"]),
+        ]
+        h = f"h{i}"
+    graph = helper.make_graph(
+        nodes,
+        "copies",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["B", *shape[1:]])],
+        [helper.make_tensor_value_info(h, TensorProto.FLOAT, ["B", *dims[1:]])],
+        inits,
+    )
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+
+
+@pytest.mark.parametrize("factor", [2, 3])
+def test_upsampling_copies_become_one_resize_of_the_same_cells(factor):
+    shape = (2, 3, 2, 3, 4)
+    model = copies_graph(shape, factor)
+    x = np.random.default_rng(factor).standard_normal(shape).astype(np.float32)
+    expected = x.repeat(factor, 2).repeat(factor, 3).repeat(factor, 4)
+    np.testing.assert_array_equal(run(model, {"x": x}), expected)
+    assert upsample_copies_as_resize(model) == 1
+    assert [node.op_type for node in model.graph.node] == ["Resize"]
+    onnx.checker.check_model(model)
+    np.testing.assert_array_equal(run(model, {"x": x}), expected)
