@@ -148,6 +148,8 @@ GROUPS = {
             "mdcore/eval/surface_quality.py": ["x_*"],
         },
         [
+            "tests/mdcore/eval/test_bootstrap.py",
+            "tests/mdcore/eval/test_validity.py",
             "tests/mdcore/eval/test_shapes.py",
             "tests/mdcore/eval/test_emd.py",
             "tests/mdcore/eval/test_generative.py",

@@ -185,10 +185,29 @@ def test_share_interval_resamples_the_flags():
     assert share_interval([True] * 4, 50, 0) == Interval(1.0, 1.0, 1.0)
 
 
+def test_intervals_stay_inside_each_metrics_range():
+    """A set against itself: MMD 0 and COV 100 at the value, where the replicates (about 63%
+    distinct shapes) score worse, so the bias-shifted bounds pass the range and are clipped."""
+    d = random_distances(5, 9, 9)
+    same = SetDistances(
+        (d.cd[1], d.cd[1], d.cd[1]), (d.emd[1], d.emd[1], d.emd[1]), d.ref_cells, d.ref_cells
+    )
+    intervals = metric_intervals([same], 200, 0)
+    for name, iv in intervals.items():
+        assert 0.0 <= iv.low <= iv.value <= iv.high <= generative.LIMITS[name], name
+    assert intervals["mmd_cd"].low == intervals["mmd_cd"].value == 0.0
+    assert intervals["cov_cd"].high == intervals["cov_cd"].value == 100.0
+
+
+def test_one_replicate_is_enough():
+    assert len(replicates(1, 3, 3, 1, 0)) == 1
+    assert share_interval([True, False], 1, 0).value == 0.5
+
+
 def test_refusals():
     with pytest.raises(FieldError, match="bootstrap=0: needs at least 1 replicate"):
         replicates(1, 3, 3, 0, 0)
-    with pytest.raises(FieldError, match="bootstrap=0"):
+    with pytest.raises(FieldError, match="bootstrap=0: needs at least 1 replicate; 1000 is"):
         share_interval([True], 0, 0)
     with pytest.raises(MdError, match="no shapes to count"):
         share_interval([], 10, 0)

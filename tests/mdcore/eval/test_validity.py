@@ -49,6 +49,12 @@ def test_each_check_on_a_hand_made_mesh(name):
 def test_the_main_component_share_is_the_largest_components_area_share():
     assert main_component_share(fragmented_box()) == pytest.approx(0.9)
     assert main_component_share(box((0.3, 0.3, 0.3))) == 1.0
+    # faces that share no edge are components of their own, the last face included
+    two = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 1, 0], [5, 0, 0], [7, 0, 0], [5, 1, 0]],
+                          [[0, 1, 2], [3, 4, 5]], process=False)  # fmt: skip
+    assert main_component_share(two) == pytest.approx(2 / 3)
+    flat = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [2, 0, 0]], [[0, 1, 2]], process=False)
+    assert main_component_share(flat) == 0.0  # no area: nothing to be a main part of
     assert MAIN_SHARE > 0.9
 
 
