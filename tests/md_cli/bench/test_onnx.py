@@ -49,7 +49,7 @@ def test_an_unknown_provider_is_one_line_before_the_export(tiny_unet_run, monkey
     )
     assert result.exit_code == 1
     assert result.output.splitlines()[-1] == (
-        "Error: unknown provider 'tpu'; use one of auto, cpu, openvino"
+        "Error: unknown provider 'tpu'; use one of auto, cpu, openvino, openvino-native"
     )
 
 
