@@ -44,20 +44,15 @@ def group_norms_as_reductions(model: Any) -> int:
         for info in [*inferred.value_info, *inferred.input]
         if info.type.tensor_type.HasField("shape")
     }
-    producer = {out: node for node in graph.node for out in node.output}
-    readers: dict[str, list[Any]] = {}
-    for node in graph.node:
-        for name in node.input:
-            readers.setdefault(name, []).append(node)
-    constants = {init.name: numpy_helper.to_array(init) for init in graph.initializer}
+    producer, readers, constants = _index(graph)
     added: dict[str, Any] = {}
 
     def constant(name: str, value: np.ndarray) -> str:
         added.setdefault(name, numpy_helper.from_array(value, name))
         return name
 
-    replaced: dict[str, list[Any]] = {}
-    dropped: set[str] = set()
+    replaced: dict[int, list[Any]] = {}
+    dropped: set[int] = set()
     for norm in graph.node:
         match = _group_norm(norm, producer, readers, constants)
         if match is None or ranks.get(match[0].input[0], 0) < 3:
@@ -72,19 +67,10 @@ def group_norms_as_reductions(model: Any) -> int:
             back=constant(f"md_gn_channels_{rank}", np.array([0, -1] + [1] * (rank - 2), np.int64)),
             eps=constant(f"md_gn{len(replaced)}_eps", np.array(eps, np.float32)),
         )
-        replaced[last.output[0]] = _reductions(first.input[0], last.output[0], names)
-        dropped |= {first.output[0], norm.output[0]}
-    if not replaced:
-        return 0
-    nodes = []
-    for node in graph.node:
-        if node.output and node.output[0] in dropped:
-            continue
-        nodes.extend(replaced.get(node.output[0], [node]) if node.output else [node])
-    del graph.node[:]
-    graph.node.extend(_live(nodes, {out.name for out in graph.output}))
-    graph.initializer.extend(added.values())
-    _drop_unread(graph)
+        replaced[id(last)] = _reductions(first.input[0], last.output[0], names)
+        dropped |= {id(first), id(norm)}
+    if replaced:
+        _splice(graph, dropped, replaced, list(added.values()))
     return len(replaced)
 
 
@@ -151,6 +137,38 @@ def _group_norm(norm, producer, readers, constants) -> tuple[Any, Any, int, floa
     return first, after[0], int(scale.size), float(eps)
 
 
+def _index(graph: Any) -> tuple[dict[str, Any], dict[str, list[Any]], dict[str, np.ndarray]]:
+    """``graph``'s node writing each value, the nodes reading each value, and its
+    initializers as arrays."""
+    from onnx import numpy_helper
+
+    producer = {out: node for node in graph.node for out in node.output}
+    readers: dict[str, list[Any]] = {}
+    for node in graph.node:
+        for name in node.input:
+            readers.setdefault(name, []).append(node)
+    constants = {init.name: numpy_helper.to_array(init) for init in graph.initializer}
+    return producer, readers, constants
+
+
+def _splice(
+    graph: Any, dropped: set[int], replaced: dict[int, list[Any]], initializers: list[Any]
+) -> None:
+    """``graph`` with the nodes whose ``id`` is a key of ``replaced`` replaced by its nodes,
+    those in ``dropped`` removed, then every node and initializer no output needs removed,
+    and ``initializers`` added."""
+    nodes = []
+    for node in graph.node:
+        if id(node) in replaced:
+            nodes.extend(replaced[id(node)])
+        elif id(node) not in dropped:
+            nodes.append(node)
+    del graph.node[:]
+    graph.node.extend(_live(nodes, {out.name for out in graph.output}))
+    graph.initializer.extend(initializers)
+    _drop_unread(graph)
+
+
 def _live(nodes: list[Any], outputs: set[str]) -> list[Any]:
     """``nodes`` (in order) that some graph output depends on."""
     needed, kept = set(outputs), []
@@ -172,12 +190,7 @@ def upsample_copies_as_resize(model: Any) -> int:
     from onnx import helper, numpy_helper
 
     graph = model.graph
-    producer = {out: node for node in graph.node for out in node.output}
-    readers: dict[str, list[Any]] = {}
-    for node in graph.node:
-        for name in node.input:
-            readers.setdefault(name, []).append(node)
-    constants = {init.name: numpy_helper.to_array(init) for init in graph.initializer}
+    producer, readers, constants = _index(graph)
     copies = {}  # the Reshape's output -> (h, axis of h, factor, the three nodes)
     for expand in graph.node:
         found = _copies(expand, producer, readers, constants)
@@ -203,26 +216,18 @@ def upsample_copies_as_resize(model: Any) -> int:
             out = following[out]
         name = f"md_resize{len(replaced)}_scales"
         added.append(numpy_helper.from_array(scales, name))
-        replaced[out] = helper.make_node(
-            "Resize",
-            [h, "", name],
-            [out],
-            mode="nearest",
-            coordinate_transformation_mode="asymmetric",
-            nearest_mode="floor",
-        )
-    if not replaced:
-        return 0
-    nodes = []
-    for node in graph.node:
-        if id(node) not in dropped:
-            nodes.append(node)
-        elif node.output[0] in replaced:
-            nodes.append(replaced[node.output[0]])
-    del graph.node[:]
-    graph.node.extend(_live(nodes, {out.name for out in graph.output}))
-    graph.initializer.extend(added)
-    _drop_unread(graph)
+        replaced[id(copies[out][3][2])] = [
+            helper.make_node(
+                "Resize",
+                [h, "", name],
+                [out],
+                mode="nearest",
+                coordinate_transformation_mode="asymmetric",
+                nearest_mode="floor",
+            )
+        ]
+    if replaced:
+        _splice(graph, dropped, replaced, added)
     return len(replaced)
 
 
